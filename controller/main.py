@@ -1,0 +1,178 @@
+"""The controller process: receive state, decide, send command; log every tick.
+
+Talks to the simulator (or the robot) only through the low-level interface of WIRE.md. The
+policy is a pure core (:mod:`controller.core`); this runner owns the link, the clock, the
+signals and the MCAP log.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from go2 import wire
+from go2.mcaplog import McapLog
+from go2.scenario import Scenario, scenario_to_dict
+from go2.transport import ControllerLink, FaultConfig, FaultyLink, LinkConfig
+
+from .core import Controller, ControllerConfig
+
+
+@dataclass(frozen=True)
+class ControllerOptions:
+    scenario: Scenario
+    policy: str = "stand"
+    link: LinkConfig = field(default_factory=LinkConfig)
+    duration_s: float | None = None  # stop after this much simulated time (from the state ticks)
+    out_dir: Path | None = None  # run.mcap and controller_summary.json go here
+    connect_timeout_s: float = 60.0  # [s wall] wait for the first state
+    idle_exit_s: float = 2.0  # [s wall] exit when states stop coming after they came
+    faults_on_receive: bool = True  # apply the scenario's faults to received states
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.flag = False
+
+    def __call__(self, signum: int, frame: object) -> None:
+        self.flag = True
+
+
+def _arr(a: np.ndarray) -> list[float]:
+    return [round(float(x), 6) for x in a]
+
+
+def run_controller(opts: ControllerOptions) -> dict:
+    """Run until the duration, a signal, or the state stream stops. Returns the summary."""
+    sc = opts.scenario
+    ctrl = Controller(ControllerConfig.for_scenario(sc, opts.policy))
+    rx = wire.Receiver("state")
+    stop = _Stop()
+    old_int = signal.signal(signal.SIGINT, stop)
+    old_term = signal.signal(signal.SIGTERM, stop)
+    log = None
+    if opts.out_dir is not None:
+        log = McapLog(
+            Path(opts.out_dir) / "run.mcap",
+            metadata={"scenario": json.dumps(scenario_to_dict(sc)), "policy": opts.policy},
+        )
+    link = ControllerLink(opts.link)
+    f = sc.faults
+    rx_link = (
+        FaultyLink(
+            link,
+            FaultConfig(
+                drop_rate=f.drop_rate,
+                corrupt_rate=f.corrupt_rate,
+                latency_ms=f.latency_ms,
+                jitter_ms=f.jitter_ms,
+                outage_ms=f.outage_ms,
+                outage_at_s=f.outage_at_s,
+                seed=sc.seed + 2,
+            ),
+            clock=lambda: ctrl.t,
+        )
+        if opts.faults_on_receive
+        else link
+    )
+    seq = 0
+    ticks = 0
+    latencies_us: list[float] = []
+    overruns = 0
+    last_state_wall: float | None = None
+    t_start = time.monotonic()
+    reason = "duration"
+    try:
+        while not stop.flag:
+            payload = rx_link.recv_state(0.05)
+            now = time.monotonic()
+            if payload is None:
+                if last_state_wall is None and now - t_start > opts.connect_timeout_s:
+                    reason = "no_simulator"
+                    break
+                if last_state_wall is not None and now - last_state_wall > opts.idle_exit_s:
+                    reason = "state_stream_ended"
+                    break
+                continue
+            t_recv = time.perf_counter()
+            msg = rx.accept(payload)
+            if not isinstance(msg, wire.State):
+                continue
+            last_state_wall = now
+            footholds = link.latest_footholds()
+            jc, info = ctrl.step(msg, footholds)
+            seq += 1
+            cmd = wire.Command(seq=seq, ack=msg.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
+            link.send_command(wire.encode_command(cmd))
+            t_sent = time.perf_counter()
+            lat_us = (t_sent - t_recv) * 1e6
+            latencies_us.append(lat_us)
+            if lat_us > 2000.0:
+                overruns += 1
+            ticks += 1
+            t = ctrl.t
+            if log is not None:
+                log.write(
+                    "/lowstate",
+                    t,
+                    {
+                        "seq": msg.seq,
+                        "tick": msg.tick,
+                        "q": _arr(msg.q),
+                        "dq": _arr(msg.dq),
+                        "tau": _arr(msg.tau),
+                        "flags": [int(x) for x in msg.flags],
+                        "quat": _arr(msg.quat),
+                        "gyro": _arr(msg.gyro),
+                        "acc": _arr(msg.acc),
+                        "foot_force": _arr(msg.foot_force),
+                    },
+                )
+                log.write(
+                    "/lowcmd",
+                    t,
+                    {
+                        "seq": seq,
+                        "ack": msg.seq,
+                        "p_des": _arr(jc.p_des),
+                        "v_des": _arr(jc.v_des),
+                        "kp": _arr(jc.kp),
+                        "kd": _arr(jc.kd),
+                        "t_ff": _arr(jc.t_ff),
+                    },
+                )
+                log.write("/timing", t, {"recv_to_send_us": lat_us, "state_seq": msg.seq})
+                for topic, obj in info.items():
+                    log.write(topic, t, obj)
+            if opts.duration_s is not None and t >= opts.duration_s - 1e-9:
+                reason = "duration"
+                break
+        if stop.flag:
+            reason = "signal"
+    finally:
+        link.close()
+        if log is not None:
+            log.close()
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    lat = np.asarray(latencies_us) if latencies_us else np.zeros(1)
+    summary = {
+        "policy": opts.policy,
+        "ticks": ticks,
+        "stop_reason": reason,
+        "tick_latency_us_p50": float(np.percentile(lat, 50)),
+        "tick_latency_us_p99": float(np.percentile(lat, 99)),
+        "tick_overruns": overruns,
+        "frames_dropped": dict(rx.counts),
+        "states_accepted": rx.accepted,
+        "faults_injected": dict(getattr(rx_link, "counters", {})),
+        "modes": ctrl.mode_history(),
+    }
+    if opts.out_dir is not None:
+        (Path(opts.out_dir) / "controller_summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,229 @@
+"""The simulator process: clock, transport and logs around :class:`sim_server.sim.Go2Sim`.
+
+``lockstep``: after publishing state k, wait for a command with ack = k, then advance 2 ms;
+until the first command arrives, republish the first state every 100 ms of wall time. A
+command that does not come within ``lockstep_timeout_s`` (wall) lets the simulator go on,
+and after 20 ms of simulated time without a valid command the watchdog damps the motors.
+``realtime``: advance at real-time factor 1 with the newest valid command, whatever its ack
+(the simulator waits for the first command before it starts, as in lockstep).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from go2 import wire
+from go2.constants import CONTROL_DT
+from go2.mcaplog import McapLog
+from go2.scenario import Scenario, scenario_to_dict
+from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink
+from sim_server.sim import Go2Sim
+
+FIRST_STATE_REPEAT_S = 0.1
+FOOTHOLDS_PERIOD_S = 0.1
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    scenario: Scenario
+    clock: Literal["lockstep", "realtime"] = "lockstep"
+    link: LinkConfig = field(default_factory=LinkConfig)
+    duration_s: float | None = None  # None: the scenario's duration
+    out_dir: Path | None = None  # truth.mcap and sim_summary.json go here
+    lockstep_timeout_s: float = 0.25  # [s wall] wait for the answering command
+    connect_timeout_s: float = 60.0  # [s wall] wait for the first command, then give up
+    publish_truth: bool = True
+
+
+@dataclass
+class SimResult:
+    sim_s: float
+    wall_s: float
+    ticks: int
+    counters: dict
+    drops: dict[str, int]
+    injected: dict[str, int]
+    reason: str  # why it stopped: duration | signal | no_controller
+
+    def to_dict(self) -> dict:
+        return {
+            "sim_s": self.sim_s,
+            "wall_s": self.wall_s,
+            "ticks": self.ticks,
+            "realtime_factor": self.sim_s / self.wall_s if self.wall_s > 0 else 0.0,
+            "counters": self.counters,
+            "frames_dropped": self.drops,
+            "faults_injected": self.injected,
+            "stop_reason": self.reason,
+        }
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.flag = False
+
+    def __call__(self, signum: int, frame: object) -> None:
+        self.flag = True
+
+
+def _fault_config(sc: Scenario) -> FaultConfig:
+    f = sc.faults
+    return FaultConfig(
+        drop_rate=f.drop_rate,
+        corrupt_rate=f.corrupt_rate,
+        latency_ms=f.latency_ms,
+        jitter_ms=f.jitter_ms,
+        outage_ms=f.outage_ms,
+        outage_at_s=f.outage_at_s,
+        seed=sc.seed + 1,
+    )
+
+
+def run_sim(opts: SimOptions) -> SimResult:
+    """Run the simulator process loop until the duration, a signal, or no controller."""
+    sc = opts.scenario
+    duration = opts.duration_s if opts.duration_s is not None else sc.duration_s
+    sim = Go2Sim(sc)
+    rx = wire.Receiver("command")
+    stop = _Stop()
+    old_int = signal.signal(signal.SIGINT, stop)
+    old_term = signal.signal(signal.SIGTERM, stop)
+    truth_log = None
+    if opts.out_dir is not None:
+        truth_log = McapLog(
+            Path(opts.out_dir) / "truth.mcap",
+            metadata={"scenario": json.dumps(scenario_to_dict(sc)), "clock": opts.clock},
+        )
+    wall0 = time.monotonic()
+    reason = "duration"
+    link = SimLink(opts.link)
+    faulty = FaultyLink(link, _fault_config(sc), clock=lambda: sim.t)
+    try:
+        last_footholds_t = -1.0
+        last_footholds_n = -1
+
+        def publish(state: wire.State) -> None:
+            nonlocal last_footholds_t, last_footholds_n
+            link.send_state(wire.encode_state(state))
+            truth = sim.truth()
+            if truth_log is not None:
+                truth_log.write("/sim/truth", sim.t, truth)
+            if opts.publish_truth:
+                link.publish_truth(json.dumps(truth).encode())
+            n_vis = len(sim.visible_pegs)
+            if sim.t - last_footholds_t >= FOOTHOLDS_PERIOD_S - 1e-9 or n_vis != last_footholds_n:
+                fh = sim.footholds()
+                link.publish_footholds(json.dumps(fh).encode())
+                if truth_log is not None and n_vis != last_footholds_n:
+                    truth_log.write("/terrain/footholds", sim.t, fh)
+                last_footholds_t, last_footholds_n = sim.t, n_vis
+
+        state = sim.state()
+        publish(state)
+        # Wait for the first valid command, republishing the first state.
+        t_connect = time.monotonic()
+        started = False
+        while not started and not stop.flag:
+            payload = faulty.recv_command(FIRST_STATE_REPEAT_S)
+            if payload is None:
+                if time.monotonic() - t_connect > opts.connect_timeout_s:
+                    reason = "no_controller"
+                    break
+                link.send_state(wire.encode_state(state))
+                continue
+            cmd = rx.accept(payload)
+            if isinstance(cmd, wire.Command):
+                sim.apply_command(cmd)
+                started = True
+        wall0 = time.monotonic()
+        if started:
+            if opts.clock == "lockstep":
+                state = _lockstep_loop(sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop)
+            else:
+                state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop)
+            if stop.flag:
+                reason = "signal"
+        elif stop.flag:
+            reason = "signal"
+    finally:
+        wall = time.monotonic() - wall0
+        link.close()
+        if truth_log is not None:
+            truth_log.close()
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    c = sim.counters
+    result = SimResult(
+        sim_s=sim.t,
+        wall_s=wall,
+        ticks=c.ticks,
+        counters={
+            "commands_applied": c.commands_applied,
+            "watchdog_ticks": c.watchdog_ticks,
+            "watchdog_events": c.watchdog_events,
+            "deadline_misses": c.deadline_misses,
+            "commands_accepted": rx.accepted,
+            "controller_restarts": rx.restarts,
+        },
+        drops=dict(rx.counts),
+        injected=dict(faulty.counters),
+        reason=reason,
+    )
+    if opts.out_dir is not None:
+        (Path(opts.out_dir) / "sim_summary.json").write_text(json.dumps(result.to_dict(), indent=2))
+    return result
+
+
+def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop) -> wire.State:  # type: ignore[no-untyped-def]
+    while sim.t < duration - 1e-9 and not stop.flag:
+        sim.step_tick(answered_seq=state.seq)
+        sim.next_state_seq()
+        state = sim.state()
+        publish(state)
+        deadline = time.monotonic() + timeout_s
+        while not stop.flag:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            payload = link.recv_command(remaining)
+            if payload is None:
+                break
+            cmd = rx.accept(payload)
+            if isinstance(cmd, wire.Command):
+                sim.apply_command(cmd)
+                if cmd.ack == state.seq:
+                    break
+    return state
+
+
+def _realtime_loop(sim, link, rx, publish, state, duration, stop) -> wire.State:  # type: ignore[no-untyped-def]
+    t0 = time.perf_counter()
+    k = 0
+    while sim.t < duration - 1e-9 and not stop.flag:
+        k += 1
+        target = t0 + k * CONTROL_DT
+        # Sleep most of the way, then spin: time.sleep overshoots by ~50-100 µs.
+        while True:
+            now = time.perf_counter()
+            rem = target - now
+            if rem <= 0:
+                break
+            if rem > 3e-4:
+                time.sleep(rem - 2e-4)
+        newest: wire.Command | None = None
+        for payload in link.drain_commands():
+            cmd = rx.accept(payload)
+            if isinstance(cmd, wire.Command):
+                newest = cmd
+        if newest is not None:
+            sim.apply_command(newest)
+        sim.step_tick(answered_seq=state.seq)
+        sim.next_state_seq()
+        state = sim.state()
+        publish(state)
+    return state

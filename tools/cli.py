@@ -1,0 +1,255 @@
+"""``ultraslow``: the command line of the stack (typer).
+
+Heavy modules are imported inside each command so that ``--help`` is instant and the
+controller process never imports the trainer (torch).
+"""
+
+from __future__ import annotations
+
+import os
+
+# Control processes pin BLAS to one thread: multi-threaded OpenBLAS gave 4 ms p99 spikes.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import json  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Annotated, Any  # noqa: E402
+
+import typer  # noqa: E402
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="ultraslow: certified ultra-slow diagonal gait for the Unitree Go2 (MuJoCo sim, VBL-QP, neural controllers).",
+)
+
+# ---- shared option types ---------------------------------------------------------------
+ScenarioOpt = Annotated[
+    str, typer.Option("--scenario", "-s", help="Built-in scenario name (see `ultraslow scenarios`) or a YAML file.")
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a scenario field: dotted.key=value, value read as YAML. Repeatable."),
+]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="Random seed (overrides the scenario's `seed`).")]
+ClockOpt = Annotated[
+    str,
+    typer.Option(
+        "--clock", help="lockstep: sim waits for each command (deterministic); realtime: sim runs at 1x wall time."
+    ),
+]
+TransportOpt = Annotated[
+    str, typer.Option("--transport", help="zenoh (default, peer-to-peer on loopback) or can (python-can).")
+]
+DurationOpt = Annotated[
+    float | None, typer.Option("--duration", help="Simulated duration [s]; default: the scenario's duration_s.")
+]
+PrefixOpt = Annotated[str, typer.Option("--prefix", help="Zenoh key prefix (keys <prefix>/lowstate, <prefix>/lowcmd).")]
+CanIfOpt = Annotated[
+    str, typer.Option("--can-interface", help="auto (socketcan if the channel exists, else udp_multicast), socketcan, udp_multicast.")
+]
+CanChOpt = Annotated[
+    str | None, typer.Option("--can-channel", help="CAN channel: vcan0/can0 for socketcan, a multicast address for udp_multicast.")
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print only the result as JSON.")]
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        _fail(f"{name}: {value!r} is not allowed; allowed: {', '.join(allowed)}")
+
+
+def _load_scenario(scenario: str, sets: list[str] | None, seed: int | None) -> Any:
+    from go2.scenario import ScenarioError, load_scenario
+
+    try:
+        return load_scenario(scenario, sets or (), seed=seed)
+    except ScenarioError as exc:
+        _fail(str(exc))
+
+
+def _link_config(transport: str, prefix: str, endpoint: str | None, can_interface: str, can_channel: str | None, role: str) -> Any:
+    from go2.transport import LinkConfig
+
+    _check_choice("--transport", transport, ("zenoh", "can"))
+    _check_choice("--can-interface", can_interface, ("auto", "socketcan", "udp_multicast"))
+    kwargs: dict[str, Any] = {"transport": transport, "prefix": prefix, "can_interface": can_interface}
+    if can_channel:
+        kwargs["can_channel"] = can_channel
+    if endpoint:
+        if role == "sim":
+            kwargs["sim_listen"] = (endpoint,)
+        kwargs["connect"] = (endpoint,)
+    return LinkConfig(**kwargs)
+
+
+# ---- commands --------------------------------------------------------------------------
+@app.command()
+def scenarios() -> None:
+    """List the built-in scenarios, one line each."""
+    from go2.scenario import builtin_scenarios
+
+    for name, desc in builtin_scenarios():
+        typer.echo(f"{name:10s} {desc}")
+
+
+@app.command()
+def sim(
+    scenario: ScenarioOpt = "flat",
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+    clock: ClockOpt = "lockstep",
+    transport: TransportOpt = "zenoh",
+    duration: DurationOpt = None,
+    endpoint: Annotated[
+        str | None, typer.Option("--endpoint", help="Zenoh endpoint the simulator listens on (default tcp/127.0.0.1:7447).")
+    ] = None,
+    prefix: PrefixOpt = "go2",
+    can_interface: CanIfOpt = "auto",
+    can_channel: CanChOpt = None,
+    lockstep_timeout: Annotated[
+        float, typer.Option("--lockstep-timeout", help="Wall time to wait for the answering command in lockstep [s].")
+    ] = 0.25,
+    connect_timeout: Annotated[
+        float, typer.Option("--connect-timeout", help="Wall time to wait for the first command before giving up [s].")
+    ] = 60.0,
+    out: Annotated[Path | None, typer.Option("--out", help="Folder for truth.mcap and sim_summary.json.")] = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Run the simulator process alone (the Go2's low-level interface over Zenoh or CAN)."""
+    _check_choice("--clock", clock, ("lockstep", "realtime"))
+    if duration is not None and duration <= 0:
+        _fail(f"--duration: {duration} must be > 0 s")
+    if lockstep_timeout <= 0:
+        _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
+    sc = _load_scenario(scenario, set_, seed)
+    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "sim")
+    from sim_server.main import SimOptions, run_sim
+
+    res = run_sim(
+        SimOptions(
+            scenario=sc,
+            clock=clock,  # type: ignore[arg-type]
+            link=link,
+            duration_s=duration,
+            out_dir=out,
+            lockstep_timeout_s=lockstep_timeout,
+            connect_timeout_s=connect_timeout,
+        )
+    )
+    d = res.to_dict()
+    typer.echo(json.dumps(d) if json_ else f"sim: {d['sim_s']:.2f} s simulated in {d['wall_s']:.2f} s wall "
+               f"(rtf {d['realtime_factor']:.2f}), stop: {d['stop_reason']}, dropped: {d['frames_dropped']}")
+    if res.reason == "no_controller":
+        raise typer.Exit(3)
+
+
+@app.command()
+def controller(
+    scenario: ScenarioOpt = "flat",
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+    policy: Annotated[str, typer.Option("--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks).")] = "stand",
+    transport: TransportOpt = "zenoh",
+    duration: DurationOpt = None,
+    endpoint: Annotated[
+        str | None, typer.Option("--endpoint", help="Zenoh endpoint of the simulator to connect to (default tcp/127.0.0.1:7447).")
+    ] = None,
+    prefix: PrefixOpt = "go2",
+    can_interface: CanIfOpt = "auto",
+    can_channel: CanChOpt = None,
+    connect_timeout: Annotated[float, typer.Option("--connect-timeout", help="Wall time to wait for the first state [s].")] = 60.0,
+    out: Annotated[Path | None, typer.Option("--out", help="Folder for run.mcap and controller_summary.json.")] = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Run the controller process alone; it talks to the simulator only through the interface."""
+    from controller.core import POLICIES
+
+    _check_choice("--policy", policy, POLICIES)
+    sc = _load_scenario(scenario, set_, seed)
+    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "controller")
+    from controller.main import ControllerOptions, run_controller
+
+    summary = run_controller(
+        ControllerOptions(
+            scenario=sc, policy=policy, link=link, duration_s=duration, out_dir=out, connect_timeout_s=connect_timeout
+        )
+    )
+    typer.echo(json.dumps(summary) if json_ else f"controller: {summary['ticks']} ticks, stop: {summary['stop_reason']}, "
+               f"latency p50 {summary['tick_latency_us_p50']:.0f} us p99 {summary['tick_latency_us_p99']:.0f} us")
+    if summary["stop_reason"] == "no_simulator":
+        raise typer.Exit(3)
+
+
+@app.command()
+def run(
+    scenario: ScenarioOpt = "pegs",
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+    policy: Annotated[str, typer.Option("--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks).")] = "stand",
+    clock: ClockOpt = "lockstep",
+    transport: TransportOpt = "zenoh",
+    duration: DurationOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Output folder; default runs/<scenario>-<policy>-<time>.")] = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Launch simulator and controller as two OS processes, supervise them, write logs and report.json."""
+    from controller.core import POLICIES
+
+    _check_choice("--policy", policy, POLICIES)
+    _check_choice("--clock", clock, ("lockstep", "realtime"))
+    _check_choice("--transport", transport, ("zenoh", "can"))
+    if duration is not None and duration <= 0:
+        _fail(f"--duration: {duration} must be > 0 s")
+    sc = _load_scenario(scenario, set_, seed)
+    from tools.run import RunOptions, launch
+
+    report, rc = launch(
+        RunOptions(scenario=sc, policy=policy, clock=clock, transport=transport, duration_s=duration, out_dir=out),
+        echo=None if json_ else typer.echo,
+    )
+    if json_:
+        typer.echo(json.dumps(report, indent=2))
+    else:
+        from tools.report import format_summary
+
+        typer.echo(format_summary(report))
+    raise typer.Exit(rc)
+
+
+@app.command()
+def report(
+    dirs: Annotated[list[Path], typer.Argument(help="Run folder(s) holding truth.mcap (two folders: side by side).")],
+    json_: JsonOpt = False,
+) -> None:
+    """Rebuild report.json and plots from a run's logs; with two folders, compare them side by side."""
+    from go2.mcaplog import LogError
+    from tools.report import build_report, format_side_by_side, format_summary
+
+    if len(dirs) > 2:
+        _fail(f"DIRS: {len(dirs)} folders given; allowed: one or two")
+    try:
+        reps = [build_report(d) for d in dirs]
+    except LogError as exc:
+        _fail(str(exc))
+    if json_:
+        typer.echo(json.dumps(reps[0] if len(reps) == 1 else reps, indent=2))
+    elif len(reps) == 1:
+        typer.echo(format_summary(reps[0]))
+    else:
+        typer.echo(format_side_by_side(reps[0], reps[1], [str(d) for d in dirs]))
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

@@ -1,0 +1,156 @@
+"""``report.json`` from a run's logs: ground truth (``truth.mcap``) and the process summaries.
+
+Errors are measured against the simulator's ground truth, never against the estimator.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from go2.mcaplog import LogError, read_topics
+
+FALL_HEIGHT_M = 0.15
+FALL_TILT_RAD = 0.8
+ARMED_HEIGHT_M = 0.20  # fall checks start once the base has stood this high (start: lying)
+
+
+def _quat_roll_pitch(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    w, x, y, z = q.T
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    return roll, pitch
+
+
+def load_truth(run_dir: Path) -> dict[str, np.ndarray]:
+    """The truth log as arrays: t, base_pos, base_quat, com_pos, feet_pos, feet_contact, nonfoot."""
+    msgs = read_topics(run_dir / "truth.mcap", ["/sim/truth"])["/sim/truth"]
+    if not msgs:
+        raise LogError(f"log {str(run_dir / 'truth.mcap')!r}: no /sim/truth messages")
+    return {
+        "t": np.array([m["t"] for _, m in msgs]),
+        "base_pos": np.array([m["base_pos"] for _, m in msgs]),
+        "base_quat": np.array([m["base_quat"] for _, m in msgs]),
+        "base_linvel": np.array([m["base_linvel"] for _, m in msgs]),
+        "base_angvel": np.array([m["base_angvel"] for _, m in msgs]),
+        "com_pos": np.array([m["com_pos"] for _, m in msgs]),
+        "feet_pos": np.array([m["feet_pos"] for _, m in msgs]),
+        "feet_contact": np.array([m["feet_contact"] for _, m in msgs], dtype=bool),
+        "nonfoot": np.array([m.get("nonfoot_contact", False) for _, m in msgs], dtype=bool),
+    }
+
+
+def fall_check(tr: dict[str, np.ndarray]) -> tuple[bool, str, float | None]:
+    """(fell, why, when [s]) by the DESIGN.md rule, once the robot has stood up."""
+    z = tr["base_pos"][:, 2]
+    armed_idx = np.flatnonzero(z >= ARMED_HEIGHT_M)
+    if armed_idx.size == 0:
+        return True, "never stood up", float(tr["t"][0])
+    a = int(armed_idx[0])
+    roll, pitch = _quat_roll_pitch(tr["base_quat"])
+    checks = [
+        (z[a:] < FALL_HEIGHT_M, f"base below {FALL_HEIGHT_M} m"),
+        ((np.abs(roll[a:]) > FALL_TILT_RAD) | (np.abs(pitch[a:]) > FALL_TILT_RAD), f"roll or pitch beyond {FALL_TILT_RAD} rad"),
+        (tr["nonfoot"][a:], "a non-foot body touched the ground"),
+    ]
+    first: tuple[int, str] | None = None
+    for mask, why in checks:
+        idx = np.flatnonzero(mask)
+        if idx.size and (first is None or idx[0] < first[0]):
+            first = (int(idx[0]), why)
+    if first is None:
+        return False, "", None
+    return True, first[1], float(tr["t"][a + first[0]])
+
+
+def _read_json(p: Path) -> dict[str, Any]:
+    if not p.is_file():
+        return {}
+    try:
+        return json.loads(p.read_text())
+    except ValueError:
+        raise LogError(f"summary {str(p)!r}: not valid JSON (damaged file)") from None
+
+
+def _sum_kinds(*dicts: dict[str, int]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in dicts:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + int(v)
+    return out
+
+
+def build_report(run_dir: str | Path, policy: str | None = None, launcher_wall_s: float | None = None) -> dict[str, Any]:
+    """Every report key that the logs of ``run_dir`` support."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise LogError(f"run folder {str(run_dir)!r}: no such folder")
+    tr = load_truth(run_dir)
+    sim_sum = _read_json(run_dir / "sim_summary.json")
+    ctl_sum = _read_json(run_dir / "controller_summary.json")
+    scen: dict[str, Any] = {}
+    sp = run_dir / "scenario.yaml"
+    if sp.is_file():
+        import yaml
+
+        scen = yaml.safe_load(sp.read_text()) or {}
+    fell, why, when = fall_check(tr)
+    duration = float(tr["t"][-1] - tr["t"][0])
+    ticks = int(sim_sum.get("ticks", len(tr["t"])))
+    misses = int(sim_sum.get("counters", {}).get("deadline_misses", 0))
+    to_sim = sim_sum.get("frames_dropped", {})
+    to_ctl = ctl_sum.get("frames_dropped", {})
+    rep: dict[str, Any] = {
+        "fell": fell,
+        "fell_reason": why,
+        "fell_at_s": when,
+        "duration_s": duration,
+        "wall_s": float(sim_sum.get("wall_s", launcher_wall_s or 0.0)),
+        "realtime_factor": float(sim_sum.get("realtime_factor", 0.0)),
+        "deadline_miss_rate": misses / ticks if ticks else 0.0,
+        "frames_dropped": _sum_kinds(to_sim, to_ctl),
+        "frames_dropped_by_direction": {"to_sim": to_sim, "to_controller": to_ctl},
+        "policy": policy or ctl_sum.get("policy") or "",
+        "scenario": scen.get("name", ""),
+        "seed": scen.get("seed"),
+        "base_height_final_m": float(tr["base_pos"][-1, 2]),
+        "watchdog_events": int(sim_sum.get("counters", {}).get("watchdog_events", 0)),
+        "tick_latency_us_p50": ctl_sum.get("tick_latency_us_p50"),
+        "tick_latency_us_p99": ctl_sum.get("tick_latency_us_p99"),
+    }
+    if launcher_wall_s is not None:
+        rep["launcher_wall_s"] = launcher_wall_s
+    return rep
+
+
+_SUMMARY_KEYS = (
+    "scenario", "policy", "seed", "fell", "fell_reason", "duration_s", "wall_s", "realtime_factor",
+    "deadline_miss_rate", "frames_dropped", "base_height_final_m", "com_rmse_m", "com_mae_m",
+    "com_success_rate", "switch_error_max_m", "support_slip_max_m", "foot_placement_error_mean_m",
+    "foot_placement_error_max_m", "steps", "cycles", "distance_m", "two_leg_hold_s",
+)
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k}={_fmt(x)}" for k, x in v.items()) or "{}"
+    return str(v)
+
+
+def format_summary(rep: dict[str, Any]) -> str:
+    lines = [f"{k:28s} {_fmt(rep[k])}" for k in _SUMMARY_KEYS if k in rep]
+    return "\n".join(lines)
+
+
+def format_side_by_side(a: dict[str, Any], b: dict[str, Any], names: list[str]) -> str:
+    w = max(20, *(len(n) for n in names))
+    lines = [f"{'key':28s} {names[0]:>{w}s} {names[1]:>{w}s}"]
+    for k in _SUMMARY_KEYS:
+        if k in a or k in b:
+            lines.append(f"{k:28s} {_fmt(a.get(k, '-')):>{w}s} {_fmt(b.get(k, '-')):>{w}s}")
+    return "\n".join(lines)
