@@ -1,0 +1,265 @@
+"""Per-tick force-distribution QP of the VBL-QP teacher, solved with OSQP in place.
+
+Variables x = δf (12,) [N]: world-frame force increments of all four feet, interface leg
+order FR, FL, RR, RL, always (fixed sparsity). The cost is
+
+    2 eᵀ P B δu + δuᵀ R δu + ‖δu − δu_prev‖²_S,   R = r_weight·I, S = smoothing·I
+
+(OSQP form ½xᵀ(2R + 2S)x + (2BᵀPe − 2Sδu_prev)ᵀx). Per foot, five constraint rows on
+f = f_ref + δf:
+
+    f_x − c f_z ≤ 0,  f_x + c f_z ≥ 0,  f_y − c f_z ≤ 0,  f_y + c f_z ≥ 0,  f_min ≤ f_z ≤ f_max
+
+with c = μ/√2 (inscribed pyramid). A swing foot keeps the same rows with l = u = 0 on δf,
+which pins δf = 0 and so f = 0 (its f_ref is zero). The stance mask therefore only moves
+bounds: OSQP is set up once and updated with ``update(q, l, u)`` each tick, warm-started.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from controller.vbl import VblError
+from go2.constants import F_MAX, F_MIN, MU_DEFAULT, N_E, N_LEGS
+
+_ROWS_PER_FOOT = 5
+_N_X = 3 * N_LEGS
+_N_ROWS = _ROWS_PER_FOOT * N_LEGS
+_INF = np.inf
+
+
+class ForceQPError(VblError):
+    """Bad configuration or inputs of the force QP (solver outcomes go to QPResult instead)."""
+
+
+@dataclass(frozen=True)
+class ForceQPConfig:
+    """mu: friction coefficient; f_min, f_max: normal force bounds [N]; r_weight: R = r·I [1/N²·…];
+    smoothing: S = s·I on δu − δu_prev; max_iter, eps_abs, eps_rel: OSQP settings."""
+
+    mu: float = MU_DEFAULT
+    f_min: float = F_MIN
+    f_max: float = F_MAX
+    r_weight: float = 1.0
+    smoothing: float = 1e-3
+    max_iter: int = 4000
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if not self.mu > 0.0:
+            raise ForceQPError(f"mu: {self.mu} is not allowed (needs > 0)")
+        if not 0.0 <= self.f_min < self.f_max:
+            raise ForceQPError(
+                f"f_min, f_max: {self.f_min}, {self.f_max} N are not allowed (need 0 <= f_min < f_max)"
+            )
+        if not self.r_weight > 0.0:
+            raise ForceQPError(f"r_weight: {self.r_weight} is not allowed (needs > 0)")
+        if not self.smoothing >= 0.0:
+            raise ForceQPError(f"smoothing: {self.smoothing} is not allowed (needs >= 0)")
+        if not self.max_iter >= 1:
+            raise ForceQPError(f"max_iter: {self.max_iter} is not allowed (needs >= 1)")
+        if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0):
+            raise ForceQPError(
+                f"eps_abs, eps_rel: {self.eps_abs}, {self.eps_rel} are not allowed (need > 0, >= 0)"
+            )
+
+
+@dataclass
+class QPResult:
+    """delta_f (4, 3) [N], zero for swing feet; f_world (4, 3) = f_ref + delta_f [N] (swing rows
+    zero); status: OSQP's status text; ok: True only for "solved"; iterations: ADMM iterations;
+    solve_time_s: wall time of the whole ``solve`` call (update + OSQP) [s];
+    max_correction_n: largest change [N] made by clipping OSQP's answer onto the bounds and
+    friction pyramid (OSQP is accurate to its tolerances only)."""
+
+    delta_f: np.ndarray
+    f_world: np.ndarray
+    status: str
+    ok: bool
+    iterations: int
+    solve_time_s: float
+    max_correction_n: float = 0.0
+
+
+def _constraint_matrix(mu: float) -> sp.csc_matrix:
+    """A (20, 12) of the five rows per foot, fixed sparsity (CSC, 36 non-zeros)."""
+    c = mu / math.sqrt(2.0)
+    rows = np.zeros((_ROWS_PER_FOOT, 3))
+    rows[0] = (1.0, 0.0, -c)
+    rows[1] = (1.0, 0.0, c)
+    rows[2] = (0.0, 1.0, -c)
+    rows[3] = (0.0, 1.0, c)
+    rows[4] = (0.0, 0.0, 1.0)
+    A = sp.block_diag([sp.csc_matrix(rows)] * N_LEGS, format="csc")
+    A.sort_indices()
+    return A
+
+
+class ForceQP:
+    """min 2 eᵀ P B δu + δuᵀ R δu + ‖δu − δu_prev‖²_S  s.t. per stance foot |f_x|,|f_y| ≤ (μ/√2) f_z,
+    f_min ≤ f_z ≤ f_max, f = f_ref + δf; swing feet δf = −f_ref (= 0 force). Always 4 feet × 3
+    variables (fixed sparsity), stance mask selects the constraints; OSQP set up once, updated
+    each tick, warm-started."""
+
+    def __init__(self, cfg: ForceQPConfig) -> None:
+        self.cfg = cfg
+        self._mu = cfg.mu
+        self._c = cfg.mu / math.sqrt(2.0)
+        w = 2.0 * (cfg.r_weight + cfg.smoothing)
+        self._P_qp = sp.diags(np.full(_N_X, w), format="csc")
+        self._A_qp = _constraint_matrix(cfg.mu)
+        self._q = np.zeros(_N_X)
+        self._l = np.zeros(_N_ROWS)
+        self._u = np.zeros(_N_ROWS)
+        self._f_ref_all = np.zeros((N_LEGS, 3))
+        self._prev = np.zeros(_N_X)
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            self._P_qp,
+            self._q,
+            self._A_qp,
+            self._l,
+            self._u,
+            verbose=False,
+            warm_starting=True,
+            polishing=False,
+            max_iter=cfg.max_iter,
+            eps_abs=cfg.eps_abs,
+            eps_rel=cfg.eps_rel,
+            eps_prim_inf=1e-7,
+            eps_dual_inf=1e-7,
+            adaptive_rho=True,
+        )
+
+    @property
+    def mu(self) -> float:
+        """Current friction coefficient."""
+        return self._mu
+
+    def set_mu(self, mu: float) -> None:
+        """Change the friction coefficient in place (same sparsity, new A values)."""
+        if not mu > 0.0:
+            raise ForceQPError(f"mu: {mu} is not allowed (needs > 0)")
+        self._mu = float(mu)
+        self._c = self._mu / math.sqrt(2.0)
+        self._solver.update(Ax=_constraint_matrix(self._mu).data)
+
+    def reset_warm_start(self) -> None:
+        """Forget the previous solution (warm start from zero)."""
+        self._solver.warm_start(x=np.zeros(_N_X), y=np.zeros(_N_ROWS))
+
+    def solve(
+        self,
+        e: np.ndarray,
+        P: np.ndarray,
+        B_stance: np.ndarray,
+        f_ref_stance: np.ndarray,
+        stance: np.ndarray,
+        delta_f_prev: np.ndarray | None = None,
+    ) -> QPResult:
+        """Solve one tick's QP.
+
+        e: error state (12,); P: Riccati solution (12, 12); B_stance: (12, 3n) columns of the n
+        stance feet in interface leg order; f_ref_stance: (n, 3) reference forces [N] likewise;
+        stance: (4,) bool, FR, FL, RR, RL; delta_f_prev: previous δf, (4, 3) or (12,) [N]
+        (None: zero). Raises ForceQPError on inconsistent shapes; solver outcomes are in the
+        result (``ok`` False unless OSQP says "solved").
+        """
+        t0 = time.perf_counter()
+        stance_b = np.asarray(stance, dtype=bool)
+        if stance_b.shape != (N_LEGS,):
+            raise ForceQPError(f"stance: shape {stance_b.shape} is not allowed (needs ({N_LEGS},) bool)")
+        n = int(stance_b.sum())
+        if B_stance.shape != (N_E, 3 * n):
+            raise ForceQPError(f"B_stance: shape {B_stance.shape} is not allowed (needs ({N_E}, {3 * n}))")
+        if f_ref_stance.shape != (n, 3):
+            raise ForceQPError(f"f_ref_stance: shape {f_ref_stance.shape} is not allowed (needs ({n}, 3))")
+
+        cfg = self.cfg
+        c = self._c
+        q = self._q
+        lo = self._l
+        up = self._u
+        f_ref = self._f_ref_all
+        f_ref.fill(0.0)
+        q.fill(0.0)
+        g = B_stance.T @ (P @ e)  # (3n,)
+        prev = self._prev
+        if delta_f_prev is None:
+            prev.fill(0.0)
+        else:
+            prev[:] = np.reshape(delta_f_prev, _N_X)
+        j = 0
+        for leg in range(N_LEGS):
+            r0 = _ROWS_PER_FOOT * leg
+            x0 = 3 * leg
+            if stance_b[leg]:
+                fx, fy, fz = f_ref_stance[j]
+                f_ref[leg, 0], f_ref[leg, 1], f_ref[leg, 2] = fx, fy, fz
+                q[x0 : x0 + 3] = 2.0 * g[3 * j : 3 * j + 3] - 2.0 * cfg.smoothing * prev[x0 : x0 + 3]
+                # Rows on δf: (δx − cδz) ≤ c fz − fx, (δx + cδz) ≥ −fx − c fz, same for y, δz in bounds.
+                lo[r0] = -_INF
+                up[r0] = c * fz - fx
+                lo[r0 + 1] = -fx - c * fz
+                up[r0 + 1] = _INF
+                lo[r0 + 2] = -_INF
+                up[r0 + 2] = c * fz - fy
+                lo[r0 + 3] = -fy - c * fz
+                up[r0 + 3] = _INF
+                lo[r0 + 4] = cfg.f_min - fz
+                up[r0 + 4] = cfg.f_max - fz
+                j += 1
+            else:
+                lo[r0 : r0 + _ROWS_PER_FOOT] = 0.0
+                up[r0 : r0 + _ROWS_PER_FOOT] = 0.0
+        solver = self._solver
+        solver.update(q=q, l=lo, u=up)
+        res = solver.solve(raise_error=False)
+        status = str(res.info.status)
+        ok = status == "solved"
+        x = res.x
+        if x is None or not np.all(np.isfinite(x)):
+            delta = np.zeros((N_LEGS, 3))
+            ok = False
+            self.reset_warm_start()
+        else:
+            delta = np.array(x, dtype=float).reshape(N_LEGS, 3)
+            delta[~stance_b] = 0.0
+            if not ok:
+                self.reset_warm_start()
+        if status == "maximum iterations reached":
+            status = f"{status} ({cfg.max_iter})"
+        f_world = f_ref + delta
+        # OSQP meets the constraints to eps_abs + eps_rel·|f| (≈ 3e-4 N at 300 N): clip the
+        # stance forces onto the bounds and the pyramid so the legs never get a force outside
+        # them; the correction is reported.
+        correction = 0.0
+        f_lo, f_hi = cfg.f_min, cfg.f_max
+        for leg in range(N_LEGS):
+            if not stance_b[leg]:
+                continue
+            fx, fy, fz = f_world[leg].tolist()
+            gz = min(max(fz, f_lo), f_hi)
+            lim = c * gz
+            gx = min(max(fx, -lim), lim)
+            gy = min(max(fy, -lim), lim)
+            if gx != fx or gy != fy or gz != fz:
+                correction = max(correction, abs(gx - fx), abs(gy - fy), abs(gz - fz))
+                f_world[leg] = (gx, gy, gz)
+                delta[leg] = f_world[leg] - f_ref[leg]
+        return QPResult(
+            delta_f=delta,
+            f_world=f_world,
+            status=status,
+            ok=ok,
+            iterations=int(res.info.iter),
+            solve_time_s=time.perf_counter() - t0,
+            max_correction_n=correction,
+        )

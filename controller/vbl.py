@@ -1,0 +1,190 @@
+"""VBL (variational-based linearisation) model of the Go2's single rigid body, and its LQR.
+
+Error state e = [e_p, e_v, e_R, e_ω] (12,), layout ``go2.constants.E_P .. E_W``:
+e_p = p − p_d [m], e_v = v − v_d [m/s], e_R = ½(R_dᵀR − RᵀR_d)^∨ [rad],
+e_ω = ω_b − RᵀR_d ω_d [rad/s] (ω_b body frame). Input δu (3n,) = world-frame ground reaction
+force increments δf_i [N] of the n stance feet, in interface leg order. About a static
+reference (ω_d = 0, Σ f_ref = m g e_z) the model is ė = A e + B δu.
+
+Derivation of the angular rows (body frame, J = R_dᵀ I_world R_d, r_i = p_foot,i − p_com):
+J ω̇ = Rᵀ Σ r_i × f_i − ω × Jω. With r_i = r_i,d − e_p, Rᵀ ≈ (I − [e_R]^) R_dᵀ and
+f_i = f_ref,i + δf_i, to first order
+ω̇ = J⁻¹R_dᵀ τ_d + J⁻¹R_dᵀ Σ[f_ref,i]^ e_p + J⁻¹[R_dᵀ τ_d]^ e_R + J⁻¹R_dᵀ Σ[r_i]^ δf_i,
+τ_d = Σ r_i,d × f_ref,i (world). At moment balance τ_d = 0 and A[ω,R] vanishes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from controller.so3 import hat, rot_error
+from go2.constants import E_P, E_R, E_V, E_W, GRAVITY, N_E
+
+
+class VblError(RuntimeError):
+    """Root error of the VBL-QP teacher (model, reference forces, Riccati, force QP)."""
+
+
+@dataclass(frozen=True)
+class RigidBodyState:
+    """Whole-robot rigid-body state.
+
+    p_com_world: CoM position [m] (3,); v_com_world: CoM velocity [m/s] (3,);
+    R_world_base: base orientation (3, 3); w_base: angular velocity, base frame [rad/s] (3,).
+    """
+
+    p_com_world: np.ndarray
+    v_com_world: np.ndarray
+    R_world_base: np.ndarray
+    w_base: np.ndarray
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Desired rigid-body state; ``w_world`` is the desired angular velocity [rad/s] (0 in practice)."""
+
+    p_com_world: np.ndarray
+    v_com_world: np.ndarray
+    R_world_base: np.ndarray
+    w_world: np.ndarray
+
+
+def error_state(x: RigidBodyState, ref: Reference) -> np.ndarray:
+    """Error e (12,) = [e_p, e_v, e_R, e_ω] of ``x`` against ``ref`` (see module docstring).
+
+    ``ref.w_world`` is the desired angular velocity in the world frame, so the desired body
+    rate is R_dᵀ ω_d and e_ω = ω_b − RᵀR_d (R_dᵀ ω_d) = ω_b − Rᵀ ω_d.
+    """
+    e = np.empty(N_E)
+    e[E_P] = x.p_com_world - ref.p_com_world
+    e[E_V] = x.v_com_world - ref.v_com_world
+    e[E_R] = rot_error(x.R_world_base, ref.R_world_base)
+    e[E_W] = x.w_base - x.R_world_base.T @ ref.w_world
+    return e
+
+
+def reference_forces(
+    mass: float, p_com_world: np.ndarray, p_feet_world: np.ndarray, gravity: float = GRAVITY
+) -> np.ndarray:
+    """Vertical reference forces f_ref (n, 3) [N] of n = 2..4 stance feet carrying m g.
+
+    Moments about the CoM balance: Σ f_z,i (x_i − x_c) = Σ f_z,i (y_i − y_c) = 0.
+    Two feet: the CoM's horizontal projection onto the support line sets the lever-rule split
+    (m g / 2 each at the midpoint); the moment about that line cannot be balanced by vertical
+    forces and is left to the feedback. Three or four feet: the minimum-norm split that meets
+    the weight and both moments. Raises VblError if a negative force would be needed (CoM
+    outside the support) or the feet are degenerate.
+
+    mass [kg]; p_com_world (3,) [m]; p_feet_world (n, 3) [m]; gravity [m/s²].
+    """
+    p_feet = np.asarray(p_feet_world, dtype=float)
+    if p_feet.ndim != 2 or p_feet.shape[1] != 3 or not 2 <= p_feet.shape[0] <= 4:
+        raise VblError(f"p_feet_world: shape {p_feet.shape} is not allowed (needs (n, 3), n = 2..4)")
+    if not mass > 0.0:
+        raise VblError(f"mass: {mass} kg is not allowed (needs > 0)")
+    weight = mass * gravity
+    n = p_feet.shape[0]
+    r_xy = p_feet[:, :2] - np.asarray(p_com_world, dtype=float)[:2]
+    if n == 2:
+        d = r_xy[1] - r_xy[0]
+        dd = float(d @ d)
+        if dd < 1e-12:
+            raise VblError("p_feet_world: the two stance feet coincide (needs distinct feet)")
+        s = float(-r_xy[0] @ d) / dd  # CoM projection: 0 at foot 0, 1 at foot 1
+        fz = np.array([(1.0 - s) * weight, s * weight])
+    else:
+        M = np.vstack([np.ones(n), r_xy[:, 0], r_xy[:, 1]])
+        if np.linalg.matrix_rank(M, tol=1e-9) < 3:
+            raise VblError(f"p_feet_world: the {n} stance feet are collinear (needs a support polygon)")
+        fz = np.linalg.lstsq(M, np.array([weight, 0.0, 0.0]), rcond=None)[0]
+    tol = 1e-9 * weight
+    if np.any(fz < -tol):
+        raise VblError(
+            f"p_com_world: CoM {np.round(p_com_world, 4).tolist()} is outside the support "
+            f"(vertical forces {np.round(fz, 2).tolist()} N; needs all >= 0)"
+        )
+    f_ref = np.zeros((n, 3))
+    f_ref[:, 2] = np.maximum(fz, 0.0)
+    return f_ref
+
+
+def vbl_matrices(
+    mass: float,
+    inertia_world: np.ndarray,
+    R_d: np.ndarray,
+    r_feet_world: np.ndarray,
+    f_ref: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A (12, 12) and B (12, 3n) of ė = A e + B δu about the reference (module docstring).
+
+    mass [kg]; inertia_world: composite inertia about the CoM, world axes, at R_d [kg·m²];
+    R_d: desired orientation (3, 3); r_feet_world: stance foot − CoM (n, 3) [m];
+    f_ref: reference ground reaction forces (n, 3) [N], world frame.
+    """
+    r = np.asarray(r_feet_world, dtype=float)
+    f = np.asarray(f_ref, dtype=float)
+    if r.ndim != 2 or r.shape[1] != 3 or r.shape != f.shape:
+        raise VblError(
+            f"r_feet_world, f_ref: shapes {r.shape}, {f.shape} are not allowed (need equal (n, 3))"
+        )
+    if not mass > 0.0:
+        raise VblError(f"mass: {mass} kg is not allowed (needs > 0)")
+    n = r.shape[0]
+    J_body = R_d.T @ inertia_world @ R_d
+    try:
+        J_inv = np.linalg.inv(J_body)
+    except np.linalg.LinAlgError:
+        raise VblError("inertia_world: singular (needs a positive-definite inertia)") from None
+    JiRt = J_inv @ R_d.T
+    A = np.zeros((N_E, N_E))
+    A[E_P, E_V] = np.eye(3)
+    A[E_R, E_W] = np.eye(3)
+    A[E_W, E_P] = JiRt @ hat(f.sum(axis=0))
+    tau_d_world = np.cross(r, f).sum(axis=0)
+    A[E_W, E_R] = J_inv @ hat(R_d.T @ tau_d_world)
+    B = np.zeros((N_E, 3 * n))
+    for i in range(n):
+        cols = slice(3 * i, 3 * i + 3)
+        B[E_V, cols] = np.eye(3) / mass
+        B[E_W, cols] = JiRt @ hat(r[i])
+    return A, B
+
+
+#: Default LQR state weights (feasibility findings) for [p, v, e_R, ω body].
+Q_DIAG_DEFAULT = np.array([2e4, 2e4, 5e4] + [2e3] * 3 + [3e4] * 3 + [3e3] * 3)
+
+
+def lqr_weights(
+    n_feet: int, q_diag: np.ndarray | None = None, r_per_force: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Q (12, 12) and R (3n, 3n) for the Riccati equation; defaults from the feasibility study."""
+    if not 1 <= n_feet <= 4:
+        raise VblError(f"n_feet: {n_feet} is not allowed (needs 1..4)")
+    qd = Q_DIAG_DEFAULT if q_diag is None else np.asarray(q_diag, dtype=float)
+    if qd.shape != (N_E,) or np.any(qd < 0.0):
+        raise VblError(f"q_diag: shape {qd.shape} is not allowed (needs ({N_E},) with entries >= 0)")
+    if not r_per_force > 0.0:
+        raise VblError(f"r_per_force: {r_per_force} is not allowed (needs > 0)")
+    return np.diag(qd), r_per_force * np.eye(3 * n_feet)
+
+
+def riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """P (12, 12) of the continuous algebraic Riccati equation AᵀP + PA − PBR⁻¹BᵀP + Q = 0.
+
+    Raises VblError if the solver fails or the closed loop A − BR⁻¹BᵀP is not Hurwitz.
+    """
+    try:
+        P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise VblError(f"riccati: solve_continuous_are failed ({exc})") from None
+    if not np.all(np.isfinite(P)):
+        raise VblError("riccati: P is not finite (needs a stabilisable (A, B))")
+    P = 0.5 * (P + P.T)
+    K = np.linalg.solve(R, B.T @ P)
+    max_re = float(np.max(np.linalg.eigvals(A - B @ K).real))
+    if not max_re < 0.0:
+        raise VblError(f"riccati: closed loop max Re(eig) = {max_re:.3g} (needs < 0, Hurwitz)")
+    return P
