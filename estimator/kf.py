@@ -1,0 +1,461 @@
+"""Linear leg-odometry Kalman filter for the Go2 base: position and velocity in the world frame.
+
+The design follows the seed paper ("linear position-velocity Kalman filter") in the form of MIT
+Cheetah's ``PositionVelocityEstimator``: orientation is not estimated but taken from the IMU
+quaternion, which makes the translational model linear.
+
+State (18): x = [p_base_world (3), v_base_world (3), p_foot_world FR, FL, RR, RL (4 × 3)].
+The four feet are states (MIT's choice) so that a foot's stance position is learnt from its own
+measurements instead of being latched once at touchdown; a stance foot is a random walk with a
+small density ``foot_process_noise``.
+
+- Input: world acceleration a = R·acc_body + g with g = (0, 0, −9.81) m/s², acc the
+  accelerometer's specific force; p ← p + v·dt + a·dt²/2, v ← v + a·dt.
+- Position measurement of a stance foot i: R·p_foot_base_i(q) = p_foot_world_i − p_base_world.
+- Velocity measurement of a stance foot i (a stance foot does not move in the world):
+  v_base_world = −R(ω × p_foot_base_i + J_i q̇_i), ω the body angular velocity.
+- A foot in swing gives no measurement; after every update its state is re-initialised to the
+  kinematic position p_base + R·p_foot_base with the matching covariance (rows of p, plus the
+  measurement noise), so that at touchdown it starts where the leg says it is.
+
+Contact comes from the foot normal force with hysteresis (:func:`contact_hysteresis`).
+The filter estimates the **base** (trunk frame origin); the controller computes the whole-robot
+CoM from this pose and the joint angles with its own model.
+
+``filterpy.kalman.KalmanFilter`` holds x, P and the precomputed F, B, Q and runs ``predict`` and
+``update`` (Joseph form); H and the diagonal R are built once per contact set and cached.
+Measured on this project's shared 2-core machine (one BLAS thread): filterpy's update with four
+stance feet ≈ 36 µs against ≈ 24 µs for a hand-written one, the whole tick ≈ 80–120 µs: filterpy's
+overhead does not dominate, so it is kept.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from estimator.config import EstimatorConfig, EstimatorError
+from go2.constants import CONTROL_DT, E_P, E_R, E_V, E_W, GRAVITY, N_E, N_LEGS, N_MOTORS
+
+N_X = 6 + 3 * N_LEGS  #: filter state size: p, v, four feet
+_G_WORLD = np.array([0.0, 0.0, -GRAVITY])
+_I3 = np.eye(3)
+
+
+class LegKinematics(Protocol):
+    """What the filter needs from leg kinematics (``go2.kinematics`` satisfies it)."""
+
+    def feet_positions_base(self, q: np.ndarray) -> np.ndarray:
+        """Foot-sphere centres in the base frame [m], (4, 3), interface order, from q (12,) [rad]."""
+        ...
+
+    def feet_jacobians_base(self, q: np.ndarray) -> np.ndarray:
+        """d p_foot_base / d q_leg [m/rad], (4, 3, 3), interface order."""
+        ...
+
+
+def _default_kinematics() -> LegKinematics:
+    try:
+        from go2 import kinematics  # noqa: PLC0415  (optional until that module exists)
+    except ImportError as exc:
+        raise EstimatorError(
+            f"kinematics: go2.kinematics cannot be imported ({exc}); pass an object with "
+            "feet_positions_base(q) and feet_jacobians_base(q)"
+        ) from None
+    return kinematics  # type: ignore[return-value]
+
+
+def quat_to_rotation(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrix R_world_base (3, 3) from a quaternion w, x, y, z (normalised here)."""
+    w, x, y, z = quat_wxyz
+    n2 = w * w + x * x + y * y + z * z
+    if not n2 > 1e-12:
+        norm = math.sqrt(max(n2, 0.0))
+        raise EstimatorError(f"quat: norm {norm:.3g} is not allowed; use a unit quaternion")
+    s = 2.0 / n2
+    return np.array(
+        [
+            [1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)],
+            [s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)],
+            [s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector log(R)^∨ [rad], (3,), angle in [0, π]."""
+    c = 0.5 * (np.trace(R) - 1.0)
+    axis_sin = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # sin θ · k
+    s = float(np.linalg.norm(axis_sin))
+    angle = math.atan2(s, c)  # well conditioned at 0 and π, unlike acos
+    if angle < 1e-6:
+        return axis_sin  # sin θ ≈ θ
+    if angle < math.pi - 1e-3:
+        return axis_sin * (angle / s)
+    # Near π: (R + Rᵀ)/2 = c·I + (1 − c)·k kᵀ gives the axis k; the sign from R − Rᵀ.
+    c = max(c, -1.0)
+    kkt = (0.5 * (R + R.T) - c * _I3) / (1.0 - c)
+    j = int(np.argmax(np.diag(kkt)))
+    axis = kkt[:, j] / math.sqrt(max(kkt[j, j], 1e-300))
+    axis /= np.linalg.norm(axis)
+    if axis @ axis_sin < 0.0:
+        axis = -axis
+    return axis * angle
+
+
+def contact_hysteresis(
+    contact_prev: np.ndarray, foot_force: np.ndarray, on_n: float, off_n: float
+) -> np.ndarray:
+    """Contact flags (4,) bool: a swing foot lands when its force exceeds ``on_n`` [N]; a
+    stance foot lifts when its force falls below ``off_n`` [N]; between the two it keeps its flag."""
+    return np.where(contact_prev, foot_force >= off_n, foot_force > on_n)
+
+
+def _hat(w: np.ndarray) -> np.ndarray:
+    """Skew matrix [w]^ (3, 3): [w]^ p = w × p."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def stance_base_velocity(
+    R_world_base: np.ndarray, w_base: np.ndarray, p_foot_base: np.ndarray, J_foot_base: np.ndarray,
+    dq_leg: np.ndarray,
+) -> np.ndarray:
+    """Base velocity [m/s, world] implied by stationary stance feet: −R(ω × p_foot + J q̇).
+
+    One foot or a stack of n feet (leading axis):
+
+    Args:
+        R_world_base: base orientation (3, 3).
+        w_base: body angular velocity (3,) [rad/s].
+        p_foot_base: foot positions in the base frame (3,) or (n, 3) [m].
+        J_foot_base: their Jacobians d p_foot_base / d q_leg (3, 3) or (n, 3, 3) [m/rad].
+        dq_leg: the legs' joint velocities (3,) or (n, 3) [rad/s].
+    Returns:
+        (3,) or (n, 3).
+    """
+    v_foot_base = p_foot_base @ _hat(w_base).T + (J_foot_base @ dq_leg[..., None])[..., 0]
+    return -(v_foot_base @ R_world_base.T)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The filter's output for one tick.
+
+    Attributes:
+        t: time stamp [s].
+        p_base_world: base (trunk frame origin) position [m], (3,).
+        v_base_world: base velocity [m/s], world frame, (3,).
+        R_world_base: base orientation, (3, 3).
+        quat_wxyz: base orientation as a unit quaternion w, x, y, z, (4,).
+        w_base: body angular velocity [rad/s], base frame, (3,).
+        contact: contact flags, interface order FR, FL, RR, RL, (4,) bool.
+        p_feet_world: foot-sphere centres [m], (4, 3): the filter's state for stance feet,
+            the kinematic position p_base + R·p_foot_base for swing feet.
+    """
+
+    t: float
+    p_base_world: np.ndarray
+    v_base_world: np.ndarray
+    R_world_base: np.ndarray
+    quat_wxyz: np.ndarray
+    w_base: np.ndarray
+    contact: np.ndarray
+    p_feet_world: np.ndarray
+
+    def as_vector(self) -> np.ndarray:
+        """12 values for logging, in the error-state layout of ``go2.constants``:
+        [p_base_world (m), v_base_world (m/s), log(R_world_base)^∨ (rad, rotation vector),
+        w_base (rad/s, body)]."""
+        out = np.empty(N_E)
+        out[E_P] = self.p_base_world
+        out[E_V] = self.v_base_world
+        out[E_R] = rotation_log(self.R_world_base)
+        out[E_W] = self.w_base
+        return out
+
+
+@dataclass(frozen=True)
+class EstimatorState:
+    """The filter's memory, enough to log, replay and restore it (arrays are copies).
+
+    Attributes:
+        t: time of the last update [s], or None before the first update after a reset.
+        x: filter state (18,): p_base_world, v_base_world, p_foot_world × 4 [m, m/s].
+        P: its covariance (18, 18).
+        contact: contact hysteresis flags (4,) bool.
+        w_filt: low-passed gyro [rad/s] (3,), or None before the first sample.
+    """
+
+    t: float | None
+    x: np.ndarray
+    P: np.ndarray
+    contact: np.ndarray
+    w_filt: np.ndarray | None
+
+
+def _shaped(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.shape != shape:
+        raise EstimatorError(f"{name}: shape {a.shape} is not allowed; use {shape}")
+    return a
+
+
+def _transition(dt: float, cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """F (18, 18), B (18, 3) and Q (18, 18) for period dt [s]; Q's foot blocks are the stance value."""
+    F = np.eye(N_X)
+    F[0:3, 3:6] = dt * _I3
+    B = np.zeros((N_X, 3))
+    B[0:3] = 0.5 * dt * dt * _I3
+    B[3:6] = dt * _I3
+    q_a = cfg.accel_noise**2
+    Q = np.zeros((N_X, N_X))
+    Q[0:3, 0:3] = (q_a * dt**3 / 3.0 + cfg.base_process_noise**2 * dt) * _I3
+    Q[0:3, 3:6] = Q[3:6, 0:3] = q_a * dt**2 / 2.0 * _I3
+    Q[3:6, 3:6] = q_a * dt * _I3
+    Q[6:, 6:] = cfg.foot_process_noise**2 * dt * np.eye(3 * N_LEGS)
+    return F, B, Q
+
+
+class LegKalmanEstimator:
+    """Base position and velocity from IMU and leg odometry (see the module docstring).
+
+    Args:
+        cfg: noise, contact and reset configuration.
+        dt: nominal control period [s]; F, B, Q are precomputed for it.
+        kinematics: leg kinematics (``feet_positions_base``, ``feet_jacobians_base``);
+            ``go2.kinematics`` when None.
+    """
+
+    def __init__(self, cfg: EstimatorConfig, dt: float = CONTROL_DT, kinematics: LegKinematics | None = None):
+        if not (isinstance(dt, int | float) and 0.0 < dt <= cfg.max_dt):
+            raise EstimatorError(f"dt: {dt!r} is not allowed; use 0 < dt <= max_dt = {cfg.max_dt}")
+        self.cfg = cfg
+        self.dt = float(dt)
+        self.kin: LegKinematics = kinematics if kinematics is not None else _default_kinematics()
+        self._kf = KalmanFilter(dim_x=N_X, dim_z=3, dim_u=3)
+        self._F, self._B, self._Q = _transition(self.dt, cfg)
+        self._kf.F, self._kf.B, self._kf.Q = self._F, self._B, self._Q
+        self._r_pos = cfg.foot_meas_noise**2
+        self._r_vel = cfg.vel_meas_noise**2
+        self._contact = np.zeros(N_LEGS, dtype=bool)
+        self._t: float | None = None
+        self._w_filt: np.ndarray | None = None
+        self._initialized = False
+        self._h_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    # ----------------------------------------------------------------------------------------
+    def reset(self, q: np.ndarray, quat: np.ndarray, p_base_world_init: np.ndarray | None = None) -> None:
+        """Start the filter from joint angles q (12,) [rad] and IMU quaternion (4,) w, x, y, z.
+
+        Without ``p_base_world_init`` the base is at x = y = 0 and, with
+        ``cfg.reset_from_kinematics``, at the height that puts the four foot-sphere centres on
+        average at ``reset_ground_height + foot_radius``; otherwise at ``cfg.initial_height``.
+        Velocity zero, all feet in swing until their forces say otherwise.
+        """
+        q = _shaped("q", q, (N_MOTORS,))
+        R = quat_to_rotation(_shaped("quat", quat, (4,)))
+        p_feet_rel = self.kin.feet_positions_base(q) @ R.T  # (4, 3) world-frame offsets
+        if p_base_world_init is not None:
+            p0 = _shaped("p_base_world_init", p_base_world_init, (3,)).copy()
+        elif self.cfg.reset_from_kinematics:
+            z_feet = self.cfg.reset_ground_height + self.cfg.foot_radius
+            p0 = np.array([0.0, 0.0, z_feet - float(np.mean(p_feet_rel[:, 2]))])
+        else:
+            p0 = np.array([0.0, 0.0, self.cfg.initial_height])
+        x = np.zeros(N_X)
+        x[0:3] = p0
+        x[6:] = (p0 + p_feet_rel).ravel()
+        P = np.zeros((N_X, N_X))
+        P[0:3, 0:3] = self.cfg.initial_pos_std**2 * _I3
+        P[3:6, 3:6] = self.cfg.initial_vel_std**2 * _I3
+        self._kf.x = x.reshape(N_X, 1)
+        self._kf.P = P
+        for i in range(N_LEGS):
+            self._reinit_foot(i, p_feet_rel[i])
+        self._contact = np.zeros(N_LEGS, dtype=bool)
+        self._t = None
+        self._w_filt = None
+        self._initialized = True
+
+    def _reinit_foot(self, i: int, p_foot_rel_world: np.ndarray) -> None:
+        """Foot i's state ← p_base + offset, covariance that of p_base plus measurement noise."""
+        x, P = self._kf.x, self._kf.P
+        s = slice(6 + 3 * i, 9 + 3 * i)
+        x[s, 0] = x[0:3, 0] + p_foot_rel_world
+        P[s, :] = P[0:3, :]
+        P[:, s] = P[:, 0:3]
+        P[s, s] = P[0:3, 0:3] + self._r_pos * _I3
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def state(self) -> EstimatorState:
+        """The filter memory (copies)."""
+        if not self._initialized:
+            raise EstimatorError("state: the filter has not been reset; call reset(q, quat) first")
+        return EstimatorState(
+            t=self._t,
+            x=self._kf.x[:, 0].copy(),
+            P=self._kf.P.copy(),
+            contact=self._contact.copy(),
+            w_filt=None if self._w_filt is None else self._w_filt.copy(),
+        )
+
+    @state.setter
+    def state(self, s: EstimatorState) -> None:
+        x = _shaped("state.x", s.x, (N_X,))
+        P = _shaped("state.P", s.P, (N_X, N_X))
+        contact = np.asarray(s.contact, dtype=bool)
+        if contact.shape != (N_LEGS,):
+            raise EstimatorError(f"state.contact: shape {contact.shape} is not allowed; use ({N_LEGS},)")
+        self._kf.x = x.reshape(N_X, 1).copy()
+        self._kf.P = P.copy()
+        self._contact = contact.copy()
+        self._t = None if s.t is None else float(s.t)
+        self._w_filt = None if s.w_filt is None else _shaped("state.w_filt", s.w_filt, (3,)).copy()
+        self._initialized = True
+
+    # ----------------------------------------------------------------------------------------
+    def update(
+        self,
+        t: float,
+        q: np.ndarray,
+        dq: np.ndarray,
+        quat: np.ndarray,
+        gyro: np.ndarray,
+        acc: np.ndarray,
+        foot_force: np.ndarray,
+    ) -> Estimate:
+        """One control tick: predict with the IMU, correct with the stance feet.
+
+        Before any ``reset`` the first call resets from its own q and quat.
+
+        Args:
+            t: time stamp [s]; the step is t − t_previous (``dt`` on the first tick).
+            q: joint angles (12,) [rad], interface order.
+            dq: joint velocities (12,) [rad/s].
+            quat: IMU orientation (4,) w, x, y, z (world ← base).
+            gyro: body angular velocity (3,) [rad/s].
+            acc: body specific force (3,) [m/s²] (≈ +9.81 up when at rest).
+            foot_force: foot normal forces (4,) [N], interface order.
+        """
+        if not self._initialized:
+            self.reset(q, quat)
+        q = _shaped("q", q, (N_MOTORS,))
+        dq = _shaped("dq", dq, (N_MOTORS,))
+        quat = _shaped("quat", quat, (4,))
+        gyro = _shaped("gyro", gyro, (3,))
+        acc = _shaped("acc", acc, (3,))
+        foot_force = _shaped("foot_force", foot_force, (N_LEGS,))
+        if not np.isfinite(np.concatenate((q, dq, quat, gyro, acc, foot_force))).all():
+            raise EstimatorError("update: a non-finite input is not allowed; every value must be finite")
+
+        if self._t is None:
+            dt = self.dt
+        else:
+            dt = float(t) - self._t
+            if not 0.0 < dt <= self.cfg.max_dt:
+                raise EstimatorError(
+                    f"t: step {dt!r} s from {self._t!r} is not allowed; use 0 < step <= {self.cfg.max_dt}"
+                )
+        self._t = float(t)
+
+        R = quat_to_rotation(quat)
+        quat_unit = quat / math.sqrt(float(quat @ quat))
+        w_base = self._filter_gyro(gyro, dt)
+
+        # Predict with the world acceleration as input.
+        kf = self._kf
+        if abs(dt - self.dt) > 1e-9:
+            F, B, Q = _transition(dt, self.cfg)
+        else:
+            F, B, Q = self._F, self._B, self._Q
+        a_world = R @ acc + _G_WORLD
+        kf.predict(u=a_world.reshape(3, 1), B=B, F=F, Q=Q)
+
+        # Contacts and kinematics.
+        contact = contact_hysteresis(self._contact, foot_force, self.cfg.contact_on_n, self.cfg.contact_off_n)
+        self._contact = contact
+        p_feet_base = self.kin.feet_positions_base(q)
+        p_feet_rel = p_feet_base @ R.T  # (4, 3) R·p_foot_base
+        stance = np.flatnonzero(contact)
+
+        if stance.size:
+            self._correct(contact, stance, p_feet_rel, p_feet_base, dq, R, w_base, q)
+
+        for i in np.flatnonzero(~contact):
+            self._reinit_foot(int(i), p_feet_rel[i])
+
+        x = kf.x[:, 0]
+        p_feet_world = x[6:].reshape(N_LEGS, 3).copy()
+        return Estimate(
+            t=float(t),
+            p_base_world=x[0:3].copy(),
+            v_base_world=x[3:6].copy(),
+            R_world_base=R,
+            quat_wxyz=quat_unit,
+            w_base=w_base.copy(),
+            contact=contact.copy(),
+            p_feet_world=p_feet_world,
+        )
+
+    def _filter_gyro(self, gyro: np.ndarray, dt: float) -> np.ndarray:
+        fc = self.cfg.gyro_lpf_hz
+        if fc <= 0.0:
+            return gyro.copy()
+        if self._w_filt is None:
+            self._w_filt = gyro.copy()
+        else:
+            alpha = dt / (dt + 1.0 / (2.0 * math.pi * fc))
+            self._w_filt = self._w_filt + alpha * (gyro - self._w_filt)
+        return self._w_filt.copy()
+
+    def _measurement_model(self, contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """H (n_z, 18) and the measurement covariance R (n_z, n_z) of a contact set (cached: 15 sets)."""
+        key = int(contact @ (1 << np.arange(N_LEGS)))
+        cached = self._h_cache.get(key)
+        if cached is not None:
+            return cached
+        stance = np.flatnonzero(contact)
+        m = stance.size
+        use_vel = self.cfg.use_velocity_meas
+        n_z = 3 * m * (2 if use_vel else 1)
+        H = np.zeros((n_z, N_X))
+        r_diag = np.full(n_z, self._r_pos)
+        for k, i in enumerate(stance):
+            H[3 * k : 3 * k + 3, 0:3] = -_I3
+            H[3 * k : 3 * k + 3, 6 + 3 * i : 9 + 3 * i] = _I3
+            if use_vel:
+                H[3 * (m + k) : 3 * (m + k) + 3, 3:6] = _I3
+                r_diag[3 * (m + k) : 3 * (m + k) + 3] = self._r_vel
+        cached = (H, np.diag(r_diag))
+        self._h_cache[key] = cached
+        return cached
+
+    def _correct(
+        self,
+        contact: np.ndarray,
+        stance: np.ndarray,
+        p_feet_rel: np.ndarray,
+        p_feet_base: np.ndarray,
+        dq: np.ndarray,
+        R: np.ndarray,
+        w_base: np.ndarray,
+        q: np.ndarray,
+    ) -> None:
+        """Measurement update with the stance feet's positions (and velocities)."""
+        kf = self._kf
+        H, R_meas = self._measurement_model(contact)
+        if self.cfg.use_velocity_meas:
+            J = self.kin.feet_jacobians_base(q)  # (4, 3, 3)
+            v_meas = stance_base_velocity(R, w_base, p_feet_base, J, dq.reshape(N_LEGS, 3))
+            z = np.concatenate((p_feet_rel[stance].ravel(), v_meas[stance].ravel()))
+        else:
+            z = p_feet_rel[stance].ravel()
+        try:
+            kf.update(z.reshape(-1, 1), R=R_meas, H=H)
+        except np.linalg.LinAlgError:
+            raise EstimatorError("update: innovation covariance is singular; check noise config") from None

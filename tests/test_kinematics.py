@@ -1,0 +1,130 @@
+"""Closed-form leg kinematics (go2/kinematics.py) against MuJoCo on our own model."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from go2.constants import HOME_Q, JOINT_RANGE
+from go2.kinematics import (
+    KinematicsError,
+    feet_jacobians_base,
+    feet_positions_base,
+    foot_jacobian_base,
+    foot_position_base,
+    leg_ik,
+)
+from go2.model import build_robot, home_qpos, indices
+
+N_SAMPLES = 60
+
+
+@pytest.fixture(scope="module")
+def mj():
+    model = build_robot()
+    return model, mujoco.MjData(model), indices(model)
+
+
+def _random_q(rng: np.random.Generator) -> np.ndarray:
+    return rng.uniform(JOINT_RANGE[:, 0], JOINT_RANGE[:, 1])
+
+
+def _mujoco_feet(model, data, idx, q, rng):
+    """Foot centres and Jacobians in the base frame from MuJoCo, with a random base pose."""
+    data.qpos[:] = home_qpos(model)
+    data.qpos[idx.qpos_adr] = q
+    data.qpos[idx.base_qpos_adr : idx.base_qpos_adr + 3] = rng.normal(size=3)
+    quat = rng.normal(size=4)
+    data.qpos[idx.base_qpos_adr + 3 : idx.base_qpos_adr + 7] = quat / np.linalg.norm(quat)
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    r_wb = data.xmat[idx.base_body].reshape(3, 3)
+    p_wb = data.xpos[idx.base_body]
+    p, jac = np.empty((4, 3)), np.empty((4, 3, 3))
+    jacp = np.zeros((3, model.nv))
+    for leg in range(4):
+        x_foot = data.geom_xpos[idx.foot_geom[leg]]
+        p[leg] = r_wb.T @ (x_foot - p_wb)
+        mujoco.mj_jac(model, data, jacp, None, x_foot, idx.foot_body[leg])
+        jac[leg] = r_wb.T @ jacp[:, idx.dof_adr[3 * leg : 3 * leg + 3]]
+    return p, jac
+
+
+def test_fk_and_jacobians_match_mujoco(mj):
+    model, data, idx = mj
+    rng = np.random.default_rng(1)
+    err_p = err_j = 0.0
+    for _ in range(N_SAMPLES):
+        q = _random_q(rng)
+        p_mj, j_mj = _mujoco_feet(model, data, idx, q, rng)
+        p, jac = feet_positions_base(q), feet_jacobians_base(q)
+        err_p = max(err_p, np.abs(p - p_mj).max())
+        err_j = max(err_j, np.abs(jac - j_mj).max())
+        for leg in range(4):
+            np.testing.assert_array_equal(foot_position_base(leg, q[3 * leg : 3 * leg + 3]), p[leg])
+            np.testing.assert_array_equal(foot_jacobian_base(leg, q[3 * leg : 3 * leg + 3]), jac[leg])
+    print(
+        f"max |FK - MuJoCo| {err_p:.2e} m, max |J - mj_jac| {err_j:.2e} m/rad over {N_SAMPLES} configurations"
+    )
+    assert err_p < 1e-6
+    assert err_j < 1e-6
+
+
+def test_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(2)
+    h = 1e-6
+    for _ in range(N_SAMPLES):
+        q = _random_q(rng)
+        for leg in range(4):
+            ql = q[3 * leg : 3 * leg + 3]
+            jac = foot_jacobian_base(leg, ql)
+            for k in range(3):
+                dq = np.zeros(3)
+                dq[k] = h
+                col = (foot_position_base(leg, ql + dq) - foot_position_base(leg, ql - dq)) / (2 * h)
+                np.testing.assert_allclose(jac[:, k], col, atol=1e-8)
+
+
+def test_home_pose_feet_are_symmetric():
+    p = feet_positions_base(HOME_Q)
+    np.testing.assert_allclose(p[0] * [1, -1, 1], p[1], atol=1e-15)  # FR mirrors FL
+    np.testing.assert_allclose(p[2] * [1, -1, 1], p[3], atol=1e-15)
+    np.testing.assert_allclose(p[:, 2], p[0, 2], atol=1e-15)
+    assert -0.28 < p[0, 2] < -0.25  # base ≈ 0.27 m above the foot-sphere bottoms
+
+
+def test_ik_round_trip():
+    rng = np.random.default_rng(3)
+    for _ in range(N_SAMPLES):
+        q = _random_q(rng)
+        for leg in range(4):
+            ql = q[3 * leg : 3 * leg + 3]
+            target = foot_position_base(leg, ql)
+            q_ik = leg_ik(leg, target, q_guess=ql)
+            np.testing.assert_allclose(q_ik, ql, atol=1e-8)
+            # Any returned solution, whatever the guess, is in range and reaches the target.
+            q_any = leg_ik(leg, target)
+            assert np.all(q_any >= JOINT_RANGE[3 * leg : 3 * leg + 3, 0] - 1e-9)
+            assert np.all(q_any <= JOINT_RANGE[3 * leg : 3 * leg + 3, 1] + 1e-9)
+            np.testing.assert_allclose(foot_position_base(leg, q_any), target, atol=1e-9)
+
+
+def test_ik_default_guess_gives_home_pose():
+    p = feet_positions_base(HOME_Q)
+    for leg in range(4):
+        np.testing.assert_allclose(leg_ik(leg, p[leg]), HOME_Q[3 * leg : 3 * leg + 3], atol=1e-10)
+
+
+def test_ik_raises_when_unreachable():
+    p_home = feet_positions_base(HOME_Q)
+    with pytest.raises(KinematicsError, match="outside reach"):
+        leg_ik(0, p_home[0] + [0.0, 0.0, -0.3])  # too far below
+    with pytest.raises(KinematicsError, match="hip axis"):
+        leg_ik(1, np.array([0.1934, 0.0465, 0.0]))  # at the hip itself
+    with pytest.raises(KinematicsError, match="joint ranges"):
+        leg_ik(0, np.array([0.1934, -0.4, 0.0]))  # reachable only with the hip beyond ±60°
+    with pytest.raises(KinematicsError, match="leg"):
+        foot_position_base(4, HOME_Q[:3])
+    with pytest.raises(KinematicsError, match="finite"):
+        leg_ik(2, np.array([np.nan, 0.0, -0.2]))
