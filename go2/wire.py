@@ -308,7 +308,7 @@ def encode_command(cmd: Command) -> bytes:
 
 def encode_state(st: State) -> bytes:
     """State → records: STATE_HEADER, MOTOR_STATE 0..11, IMU_QUAT, IMU_GYRO, IMU_ACC, FOOT_FORCE,
-    CRC (304 bytes).
+    CRC (288 bytes).
 
     Linear and i16 fields are clamped to their ranges; temperature is rounded and clamped to
     0..255 °C; flags must be integers using only bits 0..2. NaN/inf, a wrong shape or bad flags
