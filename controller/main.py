@@ -17,6 +17,7 @@ import numpy as np
 
 from go2 import wire
 from go2.mcaplog import McapLog
+from go2.procinfo import peak_rss_mb
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import ControllerLink, FaultConfig, FaultyLink, LinkConfig
 
@@ -80,7 +81,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         if opts.faults_on_receive
         else link
     )
-    seq = 0
+    seq = -1  # the first command has seq 0: a restarted controller is always recognised as one
     ticks = 0
     latencies_us: list[float] = []
     overruns = 0
@@ -107,7 +108,9 @@ def run_controller(opts: ControllerOptions) -> dict:
             footholds = link.latest_footholds()
             jc, info = ctrl.step(msg, footholds)
             seq += 1
-            cmd = wire.Command(seq=seq, ack=msg.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
+            cmd = wire.Command(
+                seq=seq, ack=msg.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff
+            )
             link.send_command(wire.encode_command(cmd))
             t_sent = time.perf_counter()
             lat_us = (t_sent - t_recv) * 1e6
@@ -172,6 +175,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         "states_accepted": rx.accepted,
         "faults_injected": dict(getattr(rx_link, "counters", {})),
         "modes": ctrl.mode_history(),
+        "peak_rss_mb": peak_rss_mb(),
     }
     if opts.out_dir is not None:
         (Path(opts.out_dir) / "controller_summary.json").write_text(json.dumps(summary, indent=2))

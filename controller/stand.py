@@ -49,7 +49,9 @@ def smoothstep(s: float) -> float:
     return s * s * (3.0 - 2.0 * s)
 
 
-def stand_command(cfg: StandConfig, mem: StandMemory, t: float, q_target: np.ndarray = HOME_Q) -> JointCommand:
+def stand_command(
+    cfg: StandConfig, mem: StandMemory, t: float, q_target: np.ndarray = HOME_Q
+) -> JointCommand:
     """Joint PD towards ``q_target``, interpolated from ``mem.q0`` over ``cfg.ramp_s``."""
     s = smoothstep((t - mem.t0) / cfg.ramp_s)
     p = mem.q0 + (q_target - mem.q0) * s

@@ -113,7 +113,9 @@ class McapLog:
         t_ns = int(round(t_s * 1e9))
         data = json.dumps(_clean(obj), separators=(",", ":")).encode()
         self._seq[topic] += 1
-        self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=self._seq[topic])
+        self._writer.add_message(
+            channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=self._seq[topic]
+        )
         if self._last_flush_ns is None:
             self._last_flush_ns = t_ns
         elif t_ns - self._last_flush_ns >= self._flush_every_ns:
@@ -139,7 +141,9 @@ class McapLog:
         self.close()
 
 
-def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[tuple[str, float, dict[str, Any]]]:
+def read_messages(
+    path: str | Path, topics: Iterable[str] | None = None
+) -> Iterator[tuple[str, float, dict[str, Any]]]:
     """Yield ``(topic, log_time_s, message)`` in file order.
 
     A file cut short (a killed process) is read up to its last complete chunk. A file that is
@@ -163,20 +167,24 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
                 if isinstance(record, Header):
                     if record.profile != PROFILE:
                         raise LogError(
-                            f"log {str(p)!r}: profile {record.profile!r} is not {PROFILE!r} (a foreign MCAP file)"
+                            f"log {str(p)!r}: profile {record.profile!r} is not {PROFILE!r} (foreign MCAP file)"
                         )
                 elif isinstance(record, Channel):
                     channels[record.id] = record.topic
                 elif isinstance(record, Message):
                     topic = channels.get(record.channel_id)
                     if topic is None:
-                        raise LogError(f"log {str(p)!r}: message on undeclared channel {record.channel_id} (damaged file)")
+                        raise LogError(
+                            f"log {str(p)!r}: message on undeclared channel {record.channel_id} (damaged file)"
+                        )
                     if want is not None and topic not in want:
                         continue
                     try:
                         obj = json.loads(record.data)
                     except ValueError:
-                        raise LogError(f"log {str(p)!r}: message {n} on {topic!r} is not JSON (damaged file)") from None
+                        raise LogError(
+                            f"log {str(p)!r}: message {n} on {topic!r} is not JSON (damaged file)"
+                        ) from None
                     n += 1
                     yield topic, record.log_time / 1e9, obj
         except LogError:

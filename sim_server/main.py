@@ -20,6 +20,7 @@ from typing import Literal
 from go2 import wire
 from go2.constants import CONTROL_DT
 from go2.mcaplog import McapLog
+from go2.procinfo import peak_rss_mb
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink
 from sim_server.sim import Go2Sim
@@ -60,6 +61,7 @@ class SimResult:
             "frames_dropped": self.drops,
             "faults_injected": self.injected,
             "stop_reason": self.reason,
+            "peak_rss_mb": peak_rss_mb(),
         }
 
 
@@ -143,7 +145,9 @@ def run_sim(opts: SimOptions) -> SimResult:
         wall0 = time.monotonic()
         if started:
             if opts.clock == "lockstep":
-                state = _lockstep_loop(sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop)
+                state = _lockstep_loop(
+                    sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop
+                )
             else:
                 state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop)
             if stop.flag:

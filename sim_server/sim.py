@@ -63,7 +63,8 @@ class SimCounters:
 
 def _scene_spec(sc: Scenario) -> SceneSpec:
     pegs = tuple(
-        PegSpec(id=f.id, x=f.x, y=f.y, z=f.z, radius=f.radius, t_appear=f.t_appear) for f in resolve_footholds(sc)
+        PegSpec(id=f.id, x=f.x, y=f.y, z=f.z, radius=f.radius, t_appear=f.t_appear)
+        for f in resolve_footholds(sc)
     )
     patches = tuple(PatchSpec(x=tuple(p.x), y=tuple(p.y), friction=p.friction) for p in sc.terrain.patches)
     return SceneSpec(
@@ -133,10 +134,14 @@ class Go2Sim:
         m.actuator_forcerange[act, 1] = TAU_MAX
         m.actuator_gear[act, 0] = 1.0
         self.data.ctrl[:] = 0.0
-        self._set_motor_law(np.zeros(N_MOTORS), np.zeros(N_MOTORS), np.zeros(N_MOTORS), np.zeros(N_MOTORS), np.zeros(N_MOTORS))
+        self._set_motor_law(
+            np.zeros(N_MOTORS), np.zeros(N_MOTORS), np.zeros(N_MOTORS), np.zeros(N_MOTORS), np.zeros(N_MOTORS)
+        )
 
-    def _set_motor_law(self, p_des: np.ndarray, v_des: np.ndarray, kp: np.ndarray, kd: np.ndarray, t_ff: np.ndarray) -> None:
-        """tau = t_ff + kp (p_des - q) + kd (v_des - dq) as an affine MuJoCo actuator, clamped by forcerange."""
+    def _set_motor_law(
+        self, p_des: np.ndarray, v_des: np.ndarray, kp: np.ndarray, kd: np.ndarray, t_ff: np.ndarray
+    ) -> None:
+        """tau = t_ff + kp (p_des - q) + kd (v_des - dq) as an affine actuator, clamped by forcerange."""
         m = self.model
         act = self.idx.actuator
         m.actuator_gainprm[act, 0] = t_ff + kp * p_des + kd * v_des
@@ -215,7 +220,11 @@ class Go2Sim:
     def state(self) -> wire.State:
         """The state message of now (before the codec's quantisation)."""
         d, idx, nz, rng = self.data, self.idx, self.noise, self.rng
-        q = d.qpos[idx.qpos_adr] + rng.normal(0.0, nz.q_rad, N_MOTORS) if nz.q_rad else d.qpos[idx.qpos_adr].copy()
+        q = (
+            d.qpos[idx.qpos_adr] + rng.normal(0.0, nz.q_rad, N_MOTORS)
+            if nz.q_rad
+            else d.qpos[idx.qpos_adr].copy()
+        )
         dq = d.qvel[idx.dof_adr] + (rng.normal(0.0, nz.dq_rad_s, N_MOTORS) if nz.dq_rad_s else 0.0)
         tau_true = d.actuator_force[idx.actuator]
         tau = tau_true + (rng.normal(0.0, nz.tau_nm, N_MOTORS) if nz.tau_nm else 0.0)
@@ -235,7 +244,9 @@ class Go2Sim:
         if nz.quat:
             dtheta = rng.normal(0.0, nz.quat, 3)
             dq_ = np.empty(4)
-            mujoco.mju_axisAngle2Quat(dq_, dtheta / (np.linalg.norm(dtheta) + 1e-12), float(np.linalg.norm(dtheta)))
+            mujoco.mju_axisAngle2Quat(
+                dq_, dtheta / (np.linalg.norm(dtheta) + 1e-12), float(np.linalg.norm(dtheta))
+            )
             out = np.empty(4)
             mujoco.mju_mulQuat(out, quat, dq_)
             quat = out

@@ -17,7 +17,14 @@ from go2.mcaplog import read_messages
 
 REPO = Path(__file__).resolve().parents[1]
 REPORT_KEYS = {
-    "fell", "duration_s", "wall_s", "realtime_factor", "deadline_miss_rate", "frames_dropped", "scenario", "seed",
+    "fell",
+    "duration_s",
+    "wall_s",
+    "realtime_factor",
+    "deadline_miss_rate",
+    "frames_dropped",
+    "scenario",
+    "seed",
     "policy",
 }
 
@@ -71,9 +78,27 @@ def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:
 def test_ctrl_c_stops_both_processes_and_keeps_logs(tmp_path: Path) -> None:
     out = tmp_path / "int"
     p = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", "--out", str(out), "--scenario", "flat", "--policy", "stand",
-         "--duration", "600", "--clock", "realtime"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "run",
+            "--out",
+            str(out),
+            "--scenario",
+            "flat",
+            "--policy",
+            "stand",
+            "--duration",
+            "600",
+            "--clock",
+            "realtime",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
     )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not (out / "truth.mcap").exists():

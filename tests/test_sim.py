@@ -11,10 +11,17 @@ from go2.scenario import load_scenario
 from sim_server.sim import WATCHDOG_KD, Go2Sim
 
 
-def _cmd(seq: int, ack: int, kp: float = 60.0, kd: float = 2.0, t_ff: np.ndarray | None = None) -> wire.Command:
+def _cmd(
+    seq: int, ack: int, kp: float = 60.0, kd: float = 2.0, t_ff: np.ndarray | None = None
+) -> wire.Command:
     z = np.zeros(N_MOTORS)
     return wire.Command(
-        seq=seq, ack=ack, p_des=HOME_Q.copy(), v_des=z, kp=np.full(N_MOTORS, kp), kd=np.full(N_MOTORS, kd),
+        seq=seq,
+        ack=ack,
+        p_des=HOME_Q.copy(),
+        v_des=z,
+        kp=np.full(N_MOTORS, kp),
+        kd=np.full(N_MOTORS, kd),
         t_ff=z if t_ff is None else t_ff,
     )
 
@@ -79,7 +86,9 @@ def test_sensor_readings_match_truth_without_noise() -> None:
 
 
 def test_push_moves_the_base() -> None:
-    sc = load_scenario("flat", ["sensor_noise=none", "pushes=[{t_s: 0.5, force_n: [0, 60, 0], duration_s: 0.1}]"])
+    sc = load_scenario(
+        "flat", ["sensor_noise=none", "pushes=[{t_s: 0.5, force_n: [0, 60, 0], duration_s: 0.1}]"]
+    )
     sim = Go2Sim(sc)
     _stand(sim, 0.5)
     y0 = sim.truth()["base_pos"][1]

@@ -86,9 +86,24 @@ def _drive(kp: float, kd: float, sim_seconds: float) -> float:
     """Run the sim on its default endpoint, command PD to home; return base height at the end."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
     sim = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "sim", "--clock", "lockstep", "--scenario", "flat",
-         "--duration", str(sim_seconds + 0.5), "--connect-timeout", "20"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "sim",
+            "--clock",
+            "lockstep",
+            "--scenario",
+            "flat",
+            "--duration",
+            str(sim_seconds + 0.5),
+            "--connect-timeout",
+            "20",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
     )
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -99,7 +114,9 @@ def _drive(kp: float, kd: float, sim_seconds: float) -> float:
     session = zenoh.open(conf)
     try:
         sub = session.declare_subscriber("go2/lowstate", lambda s: states.put(s.payload.to_bytes()))
-        tsub = session.declare_subscriber("go2/sim/truth", lambda s: truth.update(json.loads(s.payload.to_bytes())))
+        tsub = session.declare_subscriber(
+            "go2/sim/truth", lambda s: truth.update(json.loads(s.payload.to_bytes()))
+        )
         pub = session.declare_publisher("go2/lowcmd")
         seq = 0
         deadline = time.monotonic() + 120

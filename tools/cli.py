@@ -22,36 +22,52 @@ import typer  # noqa: E402
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
-    help="ultraslow: certified ultra-slow diagonal gait for the Unitree Go2 (MuJoCo sim, VBL-QP, neural controllers).",
+    help="ultraslow: certified ultra-slow diagonal gait for the Unitree Go2 (MuJoCo, VBL-QP, neural nets).",
 )
 
 # ---- shared option types ---------------------------------------------------------------
 ScenarioOpt = Annotated[
-    str, typer.Option("--scenario", "-s", help="Built-in scenario name (see `ultraslow scenarios`) or a YAML file.")
+    str,
+    typer.Option(
+        "--scenario", "-s", help="Built-in scenario name (see `ultraslow scenarios`) or a YAML file."
+    ),
 ]
 SetOpt = Annotated[
     list[str] | None,
-    typer.Option("--set", help="Override a scenario field: dotted.key=value, value read as YAML. Repeatable."),
+    typer.Option(
+        "--set", help="Override a scenario field: dotted.key=value, value read as YAML. Repeatable."
+    ),
 ]
 SeedOpt = Annotated[int | None, typer.Option("--seed", help="Random seed (overrides the scenario's `seed`).")]
 ClockOpt = Annotated[
     str,
     typer.Option(
-        "--clock", help="lockstep: sim waits for each command (deterministic); realtime: sim runs at 1x wall time."
+        "--clock",
+        help="lockstep: sim waits for each command (deterministic); realtime: sim runs at 1x wall time.",
     ),
 ]
 TransportOpt = Annotated[
     str, typer.Option("--transport", help="zenoh (default, peer-to-peer on loopback) or can (python-can).")
 ]
 DurationOpt = Annotated[
-    float | None, typer.Option("--duration", help="Simulated duration [s]; default: the scenario's duration_s.")
+    float | None,
+    typer.Option("--duration", help="Simulated duration [s]; default: the scenario's duration_s."),
 ]
-PrefixOpt = Annotated[str, typer.Option("--prefix", help="Zenoh key prefix (keys <prefix>/lowstate, <prefix>/lowcmd).")]
+PrefixOpt = Annotated[
+    str, typer.Option("--prefix", help="Zenoh key prefix (keys <prefix>/lowstate, <prefix>/lowcmd).")
+]
 CanIfOpt = Annotated[
-    str, typer.Option("--can-interface", help="auto (socketcan if the channel exists, else udp_multicast), socketcan, udp_multicast.")
+    str,
+    typer.Option(
+        "--can-interface",
+        help="auto (socketcan if the channel exists, else udp_multicast), socketcan, udp_multicast.",
+    ),
 ]
 CanChOpt = Annotated[
-    str | None, typer.Option("--can-channel", help="CAN channel: vcan0/can0 for socketcan, a multicast address for udp_multicast.")
+    str | None,
+    typer.Option(
+        "--can-channel", help="CAN channel: vcan0/can0 for socketcan, a multicast address for udp_multicast."
+    ),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print only the result as JSON.")]
 
@@ -75,7 +91,9 @@ def _load_scenario(scenario: str, sets: list[str] | None, seed: int | None) -> A
         _fail(str(exc))
 
 
-def _link_config(transport: str, prefix: str, endpoint: str | None, can_interface: str, can_channel: str | None, role: str) -> Any:
+def _link_config(
+    transport: str, prefix: str, endpoint: str | None, can_interface: str, can_channel: str | None, role: str
+) -> Any:
     from go2.transport import LinkConfig
 
     _check_choice("--transport", transport, ("zenoh", "can"))
@@ -109,18 +127,29 @@ def sim(
     transport: TransportOpt = "zenoh",
     duration: DurationOpt = None,
     endpoint: Annotated[
-        str | None, typer.Option("--endpoint", help="Zenoh endpoint the simulator listens on (default tcp/127.0.0.1:7447).")
+        str | None,
+        typer.Option(
+            "--endpoint", help="Zenoh endpoint the simulator listens on (default tcp/127.0.0.1:7447)."
+        ),
     ] = None,
     prefix: PrefixOpt = "go2",
     can_interface: CanIfOpt = "auto",
     can_channel: CanChOpt = None,
     lockstep_timeout: Annotated[
-        float, typer.Option("--lockstep-timeout", help="Wall time to wait for the answering command in lockstep [s].")
+        float,
+        typer.Option(
+            "--lockstep-timeout", help="Wall time to wait for the answering command in lockstep [s]."
+        ),
     ] = 0.25,
     connect_timeout: Annotated[
-        float, typer.Option("--connect-timeout", help="Wall time to wait for the first command before giving up [s].")
+        float,
+        typer.Option(
+            "--connect-timeout", help="Wall time to wait for the first command before giving up [s]."
+        ),
     ] = 60.0,
-    out: Annotated[Path | None, typer.Option("--out", help="Folder for truth.mcap and sim_summary.json.")] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Folder for truth.mcap and sim_summary.json.")
+    ] = None,
     json_: JsonOpt = False,
 ) -> None:
     """Run the simulator process alone (the Go2's low-level interface over Zenoh or CAN)."""
@@ -145,8 +174,12 @@ def sim(
         )
     )
     d = res.to_dict()
-    typer.echo(json.dumps(d) if json_ else f"sim: {d['sim_s']:.2f} s simulated in {d['wall_s']:.2f} s wall "
-               f"(rtf {d['realtime_factor']:.2f}), stop: {d['stop_reason']}, dropped: {d['frames_dropped']}")
+    typer.echo(
+        json.dumps(d)
+        if json_
+        else f"sim: {d['sim_s']:.2f} s simulated in {d['wall_s']:.2f} s wall "
+        f"(rtf {d['realtime_factor']:.2f}), stop: {d['stop_reason']}, dropped: {d['frames_dropped']}"
+    )
     if res.reason == "no_controller":
         raise typer.Exit(3)
 
@@ -156,17 +189,29 @@ def controller(
     scenario: ScenarioOpt = "flat",
     set_: SetOpt = None,
     seed: SeedOpt = None,
-    policy: Annotated[str, typer.Option("--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks).")] = "stand",
+    policy: Annotated[
+        str,
+        typer.Option(
+            "--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks)."
+        ),
+    ] = "stand",
     transport: TransportOpt = "zenoh",
     duration: DurationOpt = None,
     endpoint: Annotated[
-        str | None, typer.Option("--endpoint", help="Zenoh endpoint of the simulator to connect to (default tcp/127.0.0.1:7447).")
+        str | None,
+        typer.Option(
+            "--endpoint", help="Zenoh endpoint of the simulator to connect to (default tcp/127.0.0.1:7447)."
+        ),
     ] = None,
     prefix: PrefixOpt = "go2",
     can_interface: CanIfOpt = "auto",
     can_channel: CanChOpt = None,
-    connect_timeout: Annotated[float, typer.Option("--connect-timeout", help="Wall time to wait for the first state [s].")] = 60.0,
-    out: Annotated[Path | None, typer.Option("--out", help="Folder for run.mcap and controller_summary.json.")] = None,
+    connect_timeout: Annotated[
+        float, typer.Option("--connect-timeout", help="Wall time to wait for the first state [s].")
+    ] = 60.0,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Folder for run.mcap and controller_summary.json.")
+    ] = None,
     json_: JsonOpt = False,
 ) -> None:
     """Run the controller process alone; it talks to the simulator only through the interface."""
@@ -179,11 +224,20 @@ def controller(
 
     summary = run_controller(
         ControllerOptions(
-            scenario=sc, policy=policy, link=link, duration_s=duration, out_dir=out, connect_timeout_s=connect_timeout
+            scenario=sc,
+            policy=policy,
+            link=link,
+            duration_s=duration,
+            out_dir=out,
+            connect_timeout_s=connect_timeout,
         )
     )
-    typer.echo(json.dumps(summary) if json_ else f"controller: {summary['ticks']} ticks, stop: {summary['stop_reason']}, "
-               f"latency p50 {summary['tick_latency_us_p50']:.0f} us p99 {summary['tick_latency_us_p99']:.0f} us")
+    typer.echo(
+        json.dumps(summary)
+        if json_
+        else f"controller: {summary['ticks']} ticks, stop: {summary['stop_reason']}, "
+        f"latency p50 {summary['tick_latency_us_p50']:.0f} us p99 {summary['tick_latency_us_p99']:.0f} us"
+    )
     if summary["stop_reason"] == "no_simulator":
         raise typer.Exit(3)
 
@@ -193,11 +247,18 @@ def run(
     scenario: ScenarioOpt = "pegs",
     set_: SetOpt = None,
     seed: SeedOpt = None,
-    policy: Annotated[str, typer.Option("--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks).")] = "stand",
+    policy: Annotated[
+        str,
+        typer.Option(
+            "--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks)."
+        ),
+    ] = "stand",
     clock: ClockOpt = "lockstep",
     transport: TransportOpt = "zenoh",
     duration: DurationOpt = None,
-    out: Annotated[Path | None, typer.Option("--out", help="Output folder; default runs/<scenario>-<policy>-<time>.")] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Output folder; default runs/<scenario>-<policy>-<time>.")
+    ] = None,
     json_: JsonOpt = False,
 ) -> None:
     """Launch simulator and controller as two OS processes, supervise them, write logs and report.json."""
@@ -212,7 +273,9 @@ def run(
     from tools.run import RunOptions, launch
 
     report, rc = launch(
-        RunOptions(scenario=sc, policy=policy, clock=clock, transport=transport, duration_s=duration, out_dir=out),
+        RunOptions(
+            scenario=sc, policy=policy, clock=clock, transport=transport, duration_s=duration, out_dir=out
+        ),
         echo=None if json_ else typer.echo,
     )
     if json_:
@@ -226,7 +289,9 @@ def run(
 
 @app.command()
 def report(
-    dirs: Annotated[list[Path], typer.Argument(help="Run folder(s) holding truth.mcap (two folders: side by side).")],
+    dirs: Annotated[
+        list[Path], typer.Argument(help="Run folder(s) holding truth.mcap (two folders: side by side).")
+    ],
     json_: JsonOpt = False,
 ) -> None:
     """Rebuild report.json and plots from a run's logs; with two folders, compare them side by side."""

@@ -53,7 +53,10 @@ def fall_check(tr: dict[str, np.ndarray]) -> tuple[bool, str, float | None]:
     roll, pitch = _quat_roll_pitch(tr["base_quat"])
     checks = [
         (z[a:] < FALL_HEIGHT_M, f"base below {FALL_HEIGHT_M} m"),
-        ((np.abs(roll[a:]) > FALL_TILT_RAD) | (np.abs(pitch[a:]) > FALL_TILT_RAD), f"roll or pitch beyond {FALL_TILT_RAD} rad"),
+        (
+            (np.abs(roll[a:]) > FALL_TILT_RAD) | (np.abs(pitch[a:]) > FALL_TILT_RAD),
+            f"roll or pitch beyond {FALL_TILT_RAD} rad",
+        ),
         (tr["nonfoot"][a:], "a non-foot body touched the ground"),
     ]
     first: tuple[int, str] | None = None
@@ -83,7 +86,9 @@ def _sum_kinds(*dicts: dict[str, int]) -> dict[str, int]:
     return out
 
 
-def build_report(run_dir: str | Path, policy: str | None = None, launcher_wall_s: float | None = None) -> dict[str, Any]:
+def build_report(
+    run_dir: str | Path, policy: str | None = None, launcher_wall_s: float | None = None
+) -> dict[str, Any]:
     """Every report key that the logs of ``run_dir`` support."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -127,10 +132,28 @@ def build_report(run_dir: str | Path, policy: str | None = None, launcher_wall_s
 
 
 _SUMMARY_KEYS = (
-    "scenario", "policy", "seed", "fell", "fell_reason", "duration_s", "wall_s", "realtime_factor",
-    "deadline_miss_rate", "frames_dropped", "base_height_final_m", "com_rmse_m", "com_mae_m",
-    "com_success_rate", "switch_error_max_m", "support_slip_max_m", "foot_placement_error_mean_m",
-    "foot_placement_error_max_m", "steps", "cycles", "distance_m", "two_leg_hold_s",
+    "scenario",
+    "policy",
+    "seed",
+    "fell",
+    "fell_reason",
+    "duration_s",
+    "wall_s",
+    "realtime_factor",
+    "deadline_miss_rate",
+    "frames_dropped",
+    "base_height_final_m",
+    "com_rmse_m",
+    "com_mae_m",
+    "com_success_rate",
+    "switch_error_max_m",
+    "support_slip_max_m",
+    "foot_placement_error_mean_m",
+    "foot_placement_error_max_m",
+    "steps",
+    "cycles",
+    "distance_m",
+    "two_leg_hold_s",
 )
 
 
