@@ -7,6 +7,7 @@ signals and the MCAP log.
 
 from __future__ import annotations
 
+import base64
 import json
 import signal
 import time
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from go2 import wire
+from go2.constants import TICK_UNIT_S
 from go2.mcaplog import McapLog
 from go2.procinfo import peak_rss_mb
 from go2.scenario import Scenario, scenario_to_dict
@@ -86,6 +88,7 @@ def run_controller(opts: ControllerOptions) -> dict:
     latencies_us: list[float] = []
     overruns = 0
     last_state_wall: float | None = None
+    last_footholds: bytes | None = None
     t_start = time.monotonic()
     reason = "duration"
     try:
@@ -107,11 +110,15 @@ def run_controller(opts: ControllerOptions) -> dict:
             last_state_wall = now
             footholds = link.latest_footholds()
             jc, info = ctrl.step(msg, footholds)
+            if footholds is not None and footholds != last_footholds and log is not None:
+                log.write("/footholds", msg.tick * TICK_UNIT_S, {"raw": footholds.decode()})
+                last_footholds = footholds
             seq += 1
             cmd = wire.Command(
                 seq=seq, ack=msg.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff
             )
-            link.send_command(wire.encode_command(cmd))
+            cmd_payload = wire.encode_command(cmd)
+            link.send_command(cmd_payload)
             t_sent = time.perf_counter()
             lat_us = (t_sent - t_recv) * 1e6
             latencies_us.append(lat_us)
@@ -126,6 +133,7 @@ def run_controller(opts: ControllerOptions) -> dict:
                     {
                         "seq": msg.seq,
                         "tick": msg.tick,
+                        "raw": base64.b64encode(payload).decode(),
                         "q": _arr(msg.q),
                         "dq": _arr(msg.dq),
                         "tau": _arr(msg.tau),
@@ -142,6 +150,7 @@ def run_controller(opts: ControllerOptions) -> dict:
                     {
                         "seq": seq,
                         "ack": msg.seq,
+                        "raw": base64.b64encode(cmd_payload).decode(),
                         "p_des": _arr(jc.p_des),
                         "v_des": _arr(jc.v_des),
                         "kp": _arr(jc.kp),

@@ -2,22 +2,30 @@
 
 Every channel carries a JSON schema (``jsonschema`` encoding, JSON messages), so Foxglove
 plots any field. Chunks are closed and the file flushed at least every ``flush_every_s``
-of log time: a process killed with ``kill -9`` leaves a file readable up to its last flush.
-The reader tolerates such a truncated file and refuses a foreign or damaged one with one
-line (:class:`LogError`).
+of log time: a process killed with ``kill -9`` leaves a file readable up to its last flush
+(the header is on disk from the start). The reader tolerates such a truncated tail and
+refuses a foreign or damaged file with one line (:class:`LogError`), damage in the middle
+included: it stops there rather than return a silently shortened log (see
+:func:`read_messages`).
 """
 
 from __future__ import annotations
 
+import io
 import json
 import math
+import os
 import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
+import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Channel, Header, Message
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, DataEnd, Header, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -26,7 +34,7 @@ _MAGIC = b"\x89MCAP0\r\n"
 
 
 class LogError(ValueError):
-    """A log file that cannot be read: missing, foreign, or damaged before any message."""
+    """A log file that cannot be read: missing, empty, foreign, cut before its header, or damaged."""
 
 
 def _number_schema(title: str) -> dict[str, Any]:
@@ -89,6 +97,7 @@ class McapLog:
         self._writer.start(profile=PROFILE, library="ultraslow")
         if metadata:
             self._writer.add_metadata("ultraslow", metadata)
+        self._writer.flush()  # magic, header and metadata on disk at once: a kill leaves a valid head
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         self._flush_every_ns = int(flush_every_s * 1e9)
@@ -141,57 +150,190 @@ class McapLog:
         self.close()
 
 
-def read_messages(
-    path: str | Path, topics: Iterable[str] | None = None
-) -> Iterator[tuple[str, float, dict[str, Any]]]:
+class _Short(Exception):
+    """A record body ended before one of its fields did."""
+
+
+class _StrictStream(ReadDataStream):
+    """A record body as a stream that refuses to read past its end (mcap's returns short reads)."""
+
+    def read(self, length: int) -> bytes:
+        data = super().read(length)
+        if len(data) != length:
+            raise _Short(f"field of {length} bytes runs past the end of its record")
+        return data
+
+
+# Failures of decoding one *complete* record (or chunk): damage, never truncation.
+_DECODE_ERRORS: tuple[type[BaseException], ...] = (
+    _Short, McapError, ValueError, struct.error, zstandard.ZstdError, RecursionError, RuntimeError,
+)
+MAX_CHUNK_BYTES = 256 * 1024 * 1024  # largest uncompressed chunk accepted (ours are ~512 KiB)
+
+
+class _Damaged(Exception):
+    def __init__(self, offset: int, what: str) -> None:
+        super().__init__(what)
+        self.offset, self.what = offset, what
+
+
+def _decompress(chunk: Chunk, offset: int) -> bytes:
+    size = chunk.uncompressed_size
+    if size > MAX_CHUNK_BYTES:
+        raise _Damaged(offset, f"chunk claims {size} uncompressed bytes (more than {MAX_CHUNK_BYTES})")
+    if chunk.compression == "":
+        data = chunk.data
+    elif chunk.compression == "zstd":
+        declared = zstandard.get_frame_parameters(chunk.data).content_size
+        if declared not in (size, zstandard.CONTENTSIZE_UNKNOWN):
+            raise _Damaged(offset, f"chunk's zstd frame holds {declared} bytes, its record says {size}")
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    else:
+        raise _Damaged(offset, f"chunk compression {chunk.compression!r} is not one of 'zstd', 'lz4', ''")
+    if len(data) != size:
+        raise _Damaged(offset, f"chunk decompresses to {len(data)} bytes, its record says {size}")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise _Damaged(offset, "chunk CRC mismatch")
+    return data
+
+
+def _chunk_records(data: bytes, offset: int) -> Iterator[Channel | Message]:
+    """Channel and Message records of a decompressed chunk; anything inconsistent is damage."""
+    pos = 0
+    while pos < len(data):
+        if len(data) - pos < 9:
+            raise _Damaged(offset, "chunk ends inside a record prefix")
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        pos += 9
+        if length > len(data) - pos:
+            raise _Damaged(offset, f"record in chunk claims {length} bytes, {len(data) - pos} remain")
+        body = data[pos : pos + length]
+        pos += length
+        if opcode == Opcode.CHANNEL:
+            yield Channel.read(_StrictStream(io.BytesIO(body)))
+        elif opcode == Opcode.MESSAGE:
+            yield Message.read(_StrictStream(io.BytesIO(body)), length)
+        # Schemas and unknown records inside a chunk carry nothing the reader needs.
+
+
+def _finished(f: IO[bytes], size: int) -> bool:
+    """True when the file ends with the closing magic (it was closed, not cut short)."""
+    if size < 2 * len(_MAGIC):
+        return False
+    f.seek(size - len(_MAGIC))
+    tail = f.read(len(_MAGIC))
+    f.seek(len(_MAGIC))
+    return tail == _MAGIC
+
+
+def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[tuple[str, float, dict[str, Any]]]:
     """Yield ``(topic, log_time_s, message)`` in file order.
 
-    A file cut short (a killed process) is read up to its last complete chunk. A file that is
-    missing, not MCAP, not written by ultraslow, or unreadable from the start raises
-    :class:`LogError` with one line.
+    A file cut short (a killed process: no closing magic) is read up to its last complete
+    record, silently. Everything else raises :class:`LogError` with one line: a missing or
+    empty file, one that is not MCAP, not written by ultraslow (profile), cut before its
+    header, or **damaged** anywhere — a chunk whose CRC, sizes or compression do not check
+    out, a record that does not decode, a message that is not a JSON object, a data-section
+    CRC mismatch, or a closed file whose records run past its end. Damage in the middle
+    raises after the messages before it were yielded (``... after N messages``): a report
+    over a silently shortened log would be wrong without notice, while a truncated tail is
+    the normal result of ``kill -9`` (the writer flushes every ``flush_every_s``).
+    The summary section after ``DataEnd`` is not read (it holds only indexes).
     """
     p = Path(path)
+    name = repr(str(p))
     if not p.is_file():
-        raise LogError(f"log {str(p)!r}: no such file")
-    with open(p, "rb") as f:
-        head = f.read(len(_MAGIC))
-        if head != _MAGIC:
-            raise LogError(f"log {str(p)!r}: not an MCAP file (bad magic bytes)")
-        f.seek(0)
+        raise LogError(f"log {name}: no such file")
+    try:
+        f = open(p, "rb")  # noqa: SIM115 (closed below)
+        size = os.fstat(f.fileno()).st_size
+    except OSError as exc:
+        raise LogError(f"log {name}: cannot be read ({exc.strerror or exc})") from None
+    with f:
+        if size == 0:
+            raise LogError(f"log {name}: empty file (0 bytes), not an MCAP file")
+        if f.read(len(_MAGIC)) != _MAGIC:
+            raise LogError(f"log {name}: not an MCAP file (bad magic bytes)")
+        finished = _finished(f, size)
         want = set(topics) if topics is not None else None
-        reader = StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True)
         channels: dict[int, str] = {}
+        crc = zlib.crc32(_MAGIC)
+        offset = len(_MAGIC)
+        header = False
         n = 0
         try:
-            for record in reader.records:
-                if isinstance(record, Header):
-                    if record.profile != PROFILE:
-                        raise LogError(
-                            f"log {str(p)!r}: profile {record.profile!r} is not {PROFILE!r} (foreign MCAP file)"
-                        )
-                elif isinstance(record, Channel):
-                    channels[record.id] = record.topic
-                elif isinstance(record, Message):
-                    topic = channels.get(record.channel_id)
-                    if topic is None:
-                        raise LogError(
-                            f"log {str(p)!r}: message on undeclared channel {record.channel_id} (damaged file)"
-                        )
-                    if want is not None and topic not in want:
-                        continue
-                    try:
-                        obj = json.loads(record.data)
-                    except ValueError:
-                        raise LogError(
-                            f"log {str(p)!r}: message {n} on {topic!r} is not JSON (damaged file)"
-                        ) from None
+            while True:
+                prefix = f.read(9)
+                if len(prefix) < 9 or struct.unpack("<BQ", prefix)[1] > size - offset - 9:
+                    # The file ends inside (or right before) this record.
+                    if not header:
+                        raise LogError(f"log {name}: cut short before its MCAP header ({size} bytes)")
+                    if finished:
+                        raise _Damaged(offset, "a record runs past the end of a closed file")
+                    return  # truncated tail of a killed writer: keep what was read
+                opcode, length = struct.unpack("<BQ", prefix)
+                body = f.read(length)
+                if len(body) != length:  # the file shrank while being read
+                    return
+                stream = _StrictStream(io.BytesIO(body))
+                try:
+                    if not header and opcode != Opcode.HEADER:
+                        raise _Damaged(offset, f"first record has opcode 0x{opcode:02x}, not a Header")
+                    if opcode == Opcode.DATA_END:
+                        end = DataEnd.read(stream)
+                        if end.data_section_crc not in (0, crc):
+                            raise _Damaged(offset, "data section CRC mismatch")
+                        return
+                    crc = zlib.crc32(body, zlib.crc32(prefix, crc))
+                    if not header:
+                        profile = Header.read(stream).profile
+                        if profile != PROFILE:
+                            raise LogError(
+                                f"log {name}: profile {profile!r} is not {PROFILE!r} (a foreign MCAP file)"
+                            )
+                        header = True
+                        records: Iterable[Channel | Message] = ()
+                    elif opcode == Opcode.CHUNK:
+                        records = list(_chunk_records(_decompress(Chunk.read(stream), offset), offset))
+                    elif opcode == Opcode.CHANNEL:
+                        records = (Channel.read(stream),)
+                    elif opcode == Opcode.MESSAGE:
+                        records = (Message.read(stream, length),)
+                    else:
+                        records = ()  # schemas, metadata, indexes, attachments
+                    decoded: list[tuple[str, int, dict[str, Any]]] = []
+                    for rec in records:
+                        if isinstance(rec, Channel):
+                            channels[rec.id] = rec.topic
+                            continue
+                        topic = channels.get(rec.channel_id)
+                        if topic is None:
+                            raise _Damaged(offset, f"message on undeclared channel {rec.channel_id}")
+                        if want is not None and topic not in want:
+                            continue
+                        obj = json.loads(rec.data)
+                        if not isinstance(obj, dict):
+                            raise _Damaged(offset, f"message on {topic!r} is JSON {type(obj).__name__}, not an object")
+                        decoded.append((topic, rec.log_time, obj))
+                except LogError:
+                    raise
+                except _DECODE_ERRORS as exc:
+                    raise _Damaged(offset, f"{type(exc).__name__}: {_first_line(exc)}") from None
+                for topic, t_ns, obj in decoded:
                     n += 1
-                    yield topic, record.log_time / 1e9, obj
-        except LogError:
-            raise
-        except (McapError, EOFError, ValueError, KeyError, OSError, struct.error):
-            # Truncated tail (kill -9) or a damaged chunk: keep what was read up to there.
-            return
+                    yield topic, t_ns / 1e9, obj
+                offset += 9 + length
+        except _Damaged as exc:
+            raise LogError(f"log {name}: damaged at byte {exc.offset} after {n} messages ({exc.what})") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0][:200] if lines else ""
 
 
 def read_topics(path: str | Path, topics: Iterable[str]) -> dict[str, list[tuple[float, dict[str, Any]]]]:
@@ -201,3 +343,23 @@ def read_topics(path: str | Path, topics: Iterable[str]) -> dict[str, list[tuple
     for topic, t, obj in read_messages(path, wanted):
         out[topic].append((t, obj))
     return out
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The ``ultraslow`` metadata record of a log (scenario, policy, clock ...); {} if none."""
+    p = Path(path)
+    if not p.is_file():
+        raise LogError(f"log {str(p)!r}: no such file")
+    with open(p, "rb") as f:
+        if f.read(len(_MAGIC)) != _MAGIC:
+            raise LogError(f"log {str(p)!r}: not an MCAP file (bad magic bytes)")
+        f.seek(0)
+        try:
+            for record in StreamReader(f, emit_chunks=False).records:
+                if isinstance(record, Metadata) and record.name == "ultraslow":
+                    return dict(record.metadata)
+                if isinstance(record, Message):
+                    break
+        except (McapError, EOFError, ValueError, KeyError, OSError, struct.error):
+            pass
+    return {}

@@ -28,15 +28,11 @@ app = typer.Typer(
 # ---- shared option types ---------------------------------------------------------------
 ScenarioOpt = Annotated[
     str,
-    typer.Option(
-        "--scenario", "-s", help="Built-in scenario name (see `ultraslow scenarios`) or a YAML file."
-    ),
+    typer.Option("--scenario", "-s", help="Built-in scenario name (see `ultraslow scenarios`) or a YAML file."),
 ]
 SetOpt = Annotated[
     list[str] | None,
-    typer.Option(
-        "--set", help="Override a scenario field: dotted.key=value, value read as YAML. Repeatable."
-    ),
+    typer.Option("--set", help="Override a scenario field: dotted.key=value, value read as YAML. Repeatable."),
 ]
 SeedOpt = Annotated[int | None, typer.Option("--seed", help="Random seed (overrides the scenario's `seed`).")]
 ClockOpt = Annotated[
@@ -53,9 +49,7 @@ DurationOpt = Annotated[
     float | None,
     typer.Option("--duration", help="Simulated duration [s]; default: the scenario's duration_s."),
 ]
-PrefixOpt = Annotated[
-    str, typer.Option("--prefix", help="Zenoh key prefix (keys <prefix>/lowstate, <prefix>/lowcmd).")
-]
+PrefixOpt = Annotated[str, typer.Option("--prefix", help="Zenoh key prefix (keys <prefix>/lowstate, <prefix>/lowcmd).")]
 CanIfOpt = Annotated[
     str,
     typer.Option(
@@ -65,9 +59,7 @@ CanIfOpt = Annotated[
 ]
 CanChOpt = Annotated[
     str | None,
-    typer.Option(
-        "--can-channel", help="CAN channel: vcan0/can0 for socketcan, a multicast address for udp_multicast."
-    ),
+    typer.Option("--can-channel", help="CAN channel: vcan0/can0 for socketcan, a multicast address for udp_multicast."),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print only the result as JSON.")]
 
@@ -128,28 +120,20 @@ def sim(
     duration: DurationOpt = None,
     endpoint: Annotated[
         str | None,
-        typer.Option(
-            "--endpoint", help="Zenoh endpoint the simulator listens on (default tcp/127.0.0.1:7447)."
-        ),
+        typer.Option("--endpoint", help="Zenoh endpoint the simulator listens on (default tcp/127.0.0.1:7447)."),
     ] = None,
     prefix: PrefixOpt = "go2",
     can_interface: CanIfOpt = "auto",
     can_channel: CanChOpt = None,
     lockstep_timeout: Annotated[
         float,
-        typer.Option(
-            "--lockstep-timeout", help="Wall time to wait for the answering command in lockstep [s]."
-        ),
+        typer.Option("--lockstep-timeout", help="Wall time to wait for the answering command in lockstep [s]."),
     ] = 0.25,
     connect_timeout: Annotated[
         float,
-        typer.Option(
-            "--connect-timeout", help="Wall time to wait for the first command before giving up [s]."
-        ),
+        typer.Option("--connect-timeout", help="Wall time to wait for the first command before giving up [s]."),
     ] = 60.0,
-    out: Annotated[
-        Path | None, typer.Option("--out", help="Folder for truth.mcap and sim_summary.json.")
-    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Folder for truth.mcap and sim_summary.json.")] = None,
     json_: JsonOpt = False,
 ) -> None:
     """Run the simulator process alone (the Go2's low-level interface over Zenoh or CAN)."""
@@ -191,17 +175,13 @@ def controller(
     seed: SeedOpt = None,
     policy: Annotated[
         str,
-        typer.Option(
-            "--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks)."
-        ),
+        typer.Option("--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks)."),
     ] = "stand",
     transport: TransportOpt = "zenoh",
     duration: DurationOpt = None,
     endpoint: Annotated[
         str | None,
-        typer.Option(
-            "--endpoint", help="Zenoh endpoint of the simulator to connect to (default tcp/127.0.0.1:7447)."
-        ),
+        typer.Option("--endpoint", help="Zenoh endpoint of the simulator to connect to (default tcp/127.0.0.1:7447)."),
     ] = None,
     prefix: PrefixOpt = "go2",
     can_interface: CanIfOpt = "auto",
@@ -209,9 +189,7 @@ def controller(
     connect_timeout: Annotated[
         float, typer.Option("--connect-timeout", help="Wall time to wait for the first state [s].")
     ] = 60.0,
-    out: Annotated[
-        Path | None, typer.Option("--out", help="Folder for run.mcap and controller_summary.json.")
-    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Folder for run.mcap and controller_summary.json.")] = None,
     json_: JsonOpt = False,
 ) -> None:
     """Run the controller process alone; it talks to the simulator only through the interface."""
@@ -249,9 +227,7 @@ def run(
     seed: SeedOpt = None,
     policy: Annotated[
         str,
-        typer.Option(
-            "--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks)."
-        ),
+        typer.Option("--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks)."),
     ] = "stand",
     clock: ClockOpt = "lockstep",
     transport: TransportOpt = "zenoh",
@@ -273,9 +249,7 @@ def run(
     from tools.run import RunOptions, launch
 
     report, rc = launch(
-        RunOptions(
-            scenario=sc, policy=policy, clock=clock, transport=transport, duration_s=duration, out_dir=out
-        ),
+        RunOptions(scenario=sc, policy=policy, clock=clock, transport=transport, duration_s=duration, out_dir=out),
         echo=None if json_ else typer.echo,
     )
     if json_:
@@ -289,9 +263,7 @@ def run(
 
 @app.command()
 def report(
-    dirs: Annotated[
-        list[Path], typer.Argument(help="Run folder(s) holding truth.mcap (two folders: side by side).")
-    ],
+    dirs: Annotated[list[Path], typer.Argument(help="Run folder(s) holding truth.mcap (two folders: side by side).")],
     json_: JsonOpt = False,
 ) -> None:
     """Rebuild report.json and plots from a run's logs; with two folders, compare them side by side."""
@@ -310,6 +282,38 @@ def report(
         typer.echo(format_summary(reps[0]))
     else:
         typer.echo(format_side_by_side(reps[0], reps[1], [str(d) for d in dirs]))
+
+
+@app.command()
+def replay(
+    log: Annotated[Path, typer.Argument(help="A controller log (run.mcap) written by `ultraslow run`.")],
+    policy: Annotated[
+        str | None,
+        typer.Option("--policy", help="Replay through another policy (stand, vbl, nn); default: the logged one."),
+    ] = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Feed a log's state messages through the controller offline; print the largest command difference per field."""
+    from controller.core import POLICIES
+    from go2.mcaplog import LogError
+    from tools.replay import replay as do_replay
+
+    if policy is not None:
+        _check_choice("--policy", policy, POLICIES)
+    try:
+        res = do_replay(log, policy)
+    except LogError as exc:
+        _fail(str(exc))
+    d = res.to_dict()
+    if json_:
+        typer.echo(json.dumps(d, indent=2))
+        return
+    typer.echo(
+        f"replayed {d['ticks']} ticks of {d['logged_policy']} through {d['policy']}; "
+        f"identical commands: {d['identical_commands']}"
+    )
+    for f, v in d["max_abs_diff"].items():
+        typer.echo(f"  max |difference| {f:6s} {v:.6g}")
 
 
 def main() -> None:  # pragma: no cover

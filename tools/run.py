@@ -85,9 +85,7 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
         common += ["--endpoint", endpoint, "--can-channel", opts.can_channel or free_multicast_channel()]
     py = [sys.executable, "-m", "tools.cli"]
     sim_cmd = py + ["sim", "--clock", opts.clock, "--json"] + common
-    ctl_cmd = (
-        py + ["controller", "--policy", opts.policy, "--json"] + common + list(opts.extra_controller_args)
-    )
+    ctl_cmd = py + ["controller", "--policy", opts.policy, "--json"] + common + list(opts.extra_controller_args)
     env = dict(os.environ)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env[var] = "1"
