@@ -331,6 +331,7 @@ class Go2Sim:
             "feet_contact": contact,
             "nonfoot_contact": nonfoot,
             "damping": self.damping,
+            "cmd_age_s": None if self.last_valid_cmd_t is None else self.t - self.last_valid_cmd_t,
         }
 
     def footholds(self) -> dict:
