@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -196,22 +197,9 @@ def save_model(path: str | Path, policy: TanhPolicy, certificate: dict, meta: di
     return path
 
 
-def load_model(
-    path: str | Path, shapes: dict[str, tuple[int, ...]] | None = None
-) -> tuple[TanhPolicy, dict, dict]:
-    """Read a model file -> (policy, certificate dict, meta dict); meta gains ``"pair"``.
-
-    shapes: expected array shapes (default ``MODEL_SHAPES``, the shipped 12-10-10-6 layout).
-    Raises ModelError (one line naming the array, its shape and the expected shape).
-    """
-    shapes = MODEL_SHAPES if shapes is None else shapes
-    path = Path(path)
-    try:
-        npz = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise ModelError(f"{path}: no such model file") from None
-    except (OSError, ValueError) as exc:
-        raise ModelError(f"{path}: not a readable .npz model file ({exc})") from None
+def _read_arrays(
+    npz: Any, path: Path, shapes: dict[str, tuple[int, ...]]
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
     with npz:
         names = set(npz.files)
         arrays: dict[str, np.ndarray] = {}
@@ -229,6 +217,31 @@ def load_model(
         if "info_json" not in names:
             raise ModelError(f"{path}: array info_json missing, expected a unicode scalar with the JSON info")
         raw = npz["info_json"]
+    return arrays, raw
+
+
+def load_model(
+    path: str | Path, shapes: dict[str, tuple[int, ...]] | None = None
+) -> tuple[TanhPolicy, dict, dict]:
+    """Read a model file -> (policy, certificate dict, meta dict); meta gains ``"pair"``.
+
+    shapes: expected array shapes (default ``MODEL_SHAPES``, the shipped 12-10-10-6 layout).
+    Raises ModelError (one line naming the array, its shape and the expected shape).
+    """
+    shapes = MODEL_SHAPES if shapes is None else shapes
+    path = Path(path)
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise ModelError(f"{path}: no such model file") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ModelError(f"{path}: not a readable .npz model file ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+    try:
+        arrays, raw = _read_arrays(npz, path, shapes)
+    except ModelError:
+        raise
+    except (OSError, ValueError, EOFError, NotImplementedError, KeyError, zipfile.BadZipFile) as exc:
+        raise ModelError(f"{path}: damaged .npz model file ({type(exc).__name__}: {exc})".splitlines()[0]) from None
     if raw.shape != () or raw.dtype.kind != "U":
         raise ModelError(
             f"{path}: array info_json has shape {raw.shape} dtype {raw.dtype}, expected a unicode scalar ()"
@@ -249,6 +262,9 @@ def load_model(
         policy = TanhPolicy(arrays["W1"], arrays["W2"], arrays["W3"], arrays["e_scale"], arrays["du_scale"])
     except ModelError as exc:
         raise ModelError(f"{path}: {exc}") from None
-    meta = dict(info.get("meta") or {})
+    meta, cert = info.get("meta") or {}, info.get("certificate") or {}
+    if not isinstance(meta, dict) or not isinstance(cert, dict):
+        raise ModelError(f"{path}: info_json.meta and info_json.certificate must be JSON objects")
+    meta = dict(meta)
     meta["pair"] = pair
-    return policy, dict(info.get("certificate") or {}), meta
+    return policy, dict(cert), meta

@@ -26,7 +26,6 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Header, Message, Metadata
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 PROFILE = "ultraslow"
@@ -166,7 +165,7 @@ class _StrictStream(ReadDataStream):
 
 # Failures of decoding one *complete* record (or chunk): damage, never truncation.
 _DECODE_ERRORS: tuple[type[BaseException], ...] = (
-    _Short, McapError, ValueError, struct.error, zstandard.ZstdError, RecursionError, RuntimeError,
+    _Short, McapError, ValueError, struct.error, zstandard.ZstdError, RecursionError, RuntimeError, OverflowError,
 )
 MAX_CHUNK_BYTES = 256 * 1024 * 1024  # largest uncompressed chunk accepted (ours are ~512 KiB)
 
@@ -244,6 +243,30 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
     the normal result of ``kill -9`` (the writer flushes every ``flush_every_s``).
     The summary section after ``DataEnd`` is not read (it holds only indexes).
     """
+    want = set(topics) if topics is not None else None
+    for item in _walk(path, want):
+        if item[0] == "message":
+            yield item[1], item[2], item[3]
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The ``ultraslow`` metadata record of a log (scenario, policy, clock ...); {} if none.
+
+    Metadata is written right after the header, so reading stops at the first chunk or
+    message. Raises :class:`LogError` as :func:`read_messages` does for what comes before.
+    """
+    for item in _walk(path, set(), stop_at_data=True):
+        if item[0] == "metadata" and item[1] == "ultraslow":
+            return dict(item[2])
+    return {}
+
+
+def _walk(path: str | Path, want: set[str] | None, stop_at_data: bool = False) -> Iterator[tuple[Any, ...]]:
+    """The file's records in order: ``("message", topic, t_s, obj)``, ``("metadata", name, dict)``.
+
+    Implements the truncation/damage rule of :func:`read_messages`; ``stop_at_data`` ends the
+    walk at the first chunk or message record.
+    """
     p = Path(path)
     name = repr(str(p))
     if not p.is_file():
@@ -259,7 +282,6 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
         if f.read(len(_MAGIC)) != _MAGIC:
             raise LogError(f"log {name}: not an MCAP file (bad magic bytes)")
         finished = _finished(f, size)
-        want = set(topics) if topics is not None else None
         channels: dict[int, str] = {}
         crc = zlib.crc32(_MAGIC)
         offset = len(_MAGIC)
@@ -276,10 +298,13 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
                         raise _Damaged(offset, "a record runs past the end of a closed file")
                     return  # truncated tail of a killed writer: keep what was read
                 opcode, length = struct.unpack("<BQ", prefix)
+                if stop_at_data and header and opcode in (Opcode.CHUNK, Opcode.MESSAGE):
+                    return
                 body = f.read(length)
                 if len(body) != length:  # the file shrank while being read
                     return
                 stream = _StrictStream(io.BytesIO(body))
+                items: list[tuple[Any, ...]] = []
                 try:
                     if not header and opcode != Opcode.HEADER:
                         raise _Damaged(offset, f"first record has opcode 0x{opcode:02x}, not a Header")
@@ -289,6 +314,7 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
                             raise _Damaged(offset, "data section CRC mismatch")
                         return
                     crc = zlib.crc32(body, zlib.crc32(prefix, crc))
+                    records: Iterable[Channel | Message] = ()
                     if not header:
                         profile = Header.read(stream).profile
                         if profile != PROFILE:
@@ -296,16 +322,16 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
                                 f"log {name}: profile {profile!r} is not {PROFILE!r} (a foreign MCAP file)"
                             )
                         header = True
-                        records: Iterable[Channel | Message] = ()
                     elif opcode == Opcode.CHUNK:
                         records = list(_chunk_records(_decompress(Chunk.read(stream), offset), offset))
                     elif opcode == Opcode.CHANNEL:
                         records = (Channel.read(stream),)
                     elif opcode == Opcode.MESSAGE:
                         records = (Message.read(stream, length),)
-                    else:
-                        records = ()  # schemas, metadata, indexes, attachments
-                    decoded: list[tuple[str, int, dict[str, Any]]] = []
+                    elif opcode == Opcode.METADATA:
+                        meta = Metadata.read(stream)
+                        items.append(("metadata", meta.name, meta.metadata))
+                    # Schemas, indexes, attachments: nothing the reader needs.
                     for rec in records:
                         if isinstance(rec, Channel):
                             channels[rec.id] = rec.topic
@@ -318,14 +344,14 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
                         obj = json.loads(rec.data)
                         if not isinstance(obj, dict):
                             raise _Damaged(offset, f"message on {topic!r} is JSON {type(obj).__name__}, not an object")
-                        decoded.append((topic, rec.log_time, obj))
+                        items.append(("message", topic, rec.log_time / 1e9, obj))
                 except LogError:
                     raise
                 except _DECODE_ERRORS as exc:
                     raise _Damaged(offset, f"{type(exc).__name__}: {_first_line(exc)}") from None
-                for topic, t_ns, obj in decoded:
-                    n += 1
-                    yield topic, t_ns / 1e9, obj
+                for item in items:
+                    n += item[0] == "message"
+                    yield item
                 offset += 9 + length
         except _Damaged as exc:
             raise LogError(f"log {name}: damaged at byte {exc.offset} after {n} messages ({exc.what})") from None
@@ -343,23 +369,3 @@ def read_topics(path: str | Path, topics: Iterable[str]) -> dict[str, list[tuple
     for topic, t, obj in read_messages(path, wanted):
         out[topic].append((t, obj))
     return out
-
-
-def read_metadata(path: str | Path) -> dict[str, str]:
-    """The ``ultraslow`` metadata record of a log (scenario, policy, clock ...); {} if none."""
-    p = Path(path)
-    if not p.is_file():
-        raise LogError(f"log {str(p)!r}: no such file")
-    with open(p, "rb") as f:
-        if f.read(len(_MAGIC)) != _MAGIC:
-            raise LogError(f"log {str(p)!r}: not an MCAP file (bad magic bytes)")
-        f.seek(0)
-        try:
-            for record in StreamReader(f, emit_chunks=False).records:
-                if isinstance(record, Metadata) and record.name == "ultraslow":
-                    return dict(record.metadata)
-                if isinstance(record, Message):
-                    break
-        except (McapError, EOFError, ValueError, KeyError, OSError, struct.error):
-            pass
-    return {}

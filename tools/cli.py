@@ -21,6 +21,7 @@ import typer  # noqa: E402
 
 app = typer.Typer(
     add_completion=False,
+    rich_markup_mode=None,  # help texts carry units in brackets, e.g. "[s]"
     no_args_is_help=True,
     help="ultraslow: certified ultra-slow diagonal gait for the Unitree Go2 (MuJoCo, VBL-QP, neural nets).",
 )
@@ -62,6 +63,14 @@ CanChOpt = Annotated[
     typer.Option("--can-channel", help="CAN channel: vcan0/can0 for socketcan, a multicast address for udp_multicast."),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print only the result as JSON.")]
+ZenohModeOpt = Annotated[
+    str,
+    typer.Option(
+        "--zenoh-mode",
+        help="peer: the simulator listens on --endpoint and peers connect to it (default, no router); "
+        "client: every process connects to a Zenoh router at --endpoint (multi-host runs).",
+    ),
+]
 
 
 def _fail(msg: str) -> None:
@@ -84,13 +93,25 @@ def _load_scenario(scenario: str, sets: list[str] | None, seed: int | None) -> A
 
 
 def _link_config(
-    transport: str, prefix: str, endpoint: str | None, can_interface: str, can_channel: str | None, role: str
+    transport: str,
+    prefix: str,
+    endpoint: str | None,
+    can_interface: str,
+    can_channel: str | None,
+    role: str,
+    zenoh_mode: str = "peer",
 ) -> Any:
     from go2.transport import LinkConfig
 
     _check_choice("--transport", transport, ("zenoh", "can"))
     _check_choice("--can-interface", can_interface, ("auto", "socketcan", "udp_multicast"))
-    kwargs: dict[str, Any] = {"transport": transport, "prefix": prefix, "can_interface": can_interface}
+    _check_choice("--zenoh-mode", zenoh_mode, ("peer", "client"))
+    kwargs: dict[str, Any] = {
+        "transport": transport,
+        "prefix": prefix,
+        "can_interface": can_interface,
+        "zenoh_mode": zenoh_mode,
+    }
     if can_channel:
         kwargs["can_channel"] = can_channel
     if endpoint:
@@ -123,6 +144,7 @@ def sim(
         typer.Option("--endpoint", help="Zenoh endpoint the simulator listens on (default tcp/127.0.0.1:7447)."),
     ] = None,
     prefix: PrefixOpt = "go2",
+    zenoh_mode: ZenohModeOpt = "peer",
     can_interface: CanIfOpt = "auto",
     can_channel: CanChOpt = None,
     lockstep_timeout: Annotated[
@@ -143,7 +165,7 @@ def sim(
     if lockstep_timeout <= 0:
         _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
     sc = _load_scenario(scenario, set_, seed)
-    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "sim")
+    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "sim", zenoh_mode)
     from sim_server.main import SimOptions, run_sim
 
     res = run_sim(
@@ -184,6 +206,7 @@ def controller(
         typer.Option("--endpoint", help="Zenoh endpoint of the simulator to connect to (default tcp/127.0.0.1:7447)."),
     ] = None,
     prefix: PrefixOpt = "go2",
+    zenoh_mode: ZenohModeOpt = "peer",
     can_interface: CanIfOpt = "auto",
     can_channel: CanChOpt = None,
     connect_timeout: Annotated[
@@ -197,7 +220,7 @@ def controller(
 
     _check_choice("--policy", policy, POLICIES)
     sc = _load_scenario(scenario, set_, seed)
-    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "controller")
+    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "controller", zenoh_mode)
     from controller.main import ControllerOptions, run_controller
 
     summary = run_controller(

@@ -6,6 +6,7 @@ Errors are measured against the simulator's ground truth, never against the esti
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -70,12 +71,37 @@ def fall_check(tr: dict[str, np.ndarray]) -> tuple[bool, str, float | None]:
 
 
 def _read_json(p: Path) -> dict[str, Any]:
+    """A process summary (a JSON object); {} if the process never wrote one."""
     if not p.is_file():
         return {}
     try:
-        return json.loads(p.read_text())
-    except ValueError:
+        obj = json.loads(p.read_bytes().decode("utf-8"))
+    except (ValueError, UnicodeDecodeError):
         raise LogError(f"summary {str(p)!r}: not valid JSON (damaged file)") from None
+    if not isinstance(obj, dict):
+        raise LogError(f"summary {str(p)!r}: holds a {type(obj).__name__}, expected a JSON object")
+    return obj
+
+
+def _field(d: dict[str, Any], path: str, kind: type, default: Any, source: str) -> Any:
+    """``d[a][b]...`` for a dotted ``path``, checked to be of ``kind`` (numbers finite)."""
+    cur: Any = d
+    for part in path.split("."):
+        if not isinstance(cur, dict) or part not in cur:
+            return default
+        cur = cur[part]
+    if cur is None:
+        return default
+    ok = isinstance(cur, kind) and not isinstance(cur, bool)
+    if kind is dict:
+        ok = isinstance(cur, dict) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in cur.values()
+        )
+    elif kind in (int, float):
+        ok = isinstance(cur, int | float) and not isinstance(cur, bool) and math.isfinite(cur)
+    if not ok:
+        raise LogError(f"summary {source!r}: field {path!r} is {cur!r}; expected {kind.__name__}")
+    return kind(cur) if kind in (int, float) else cur
 
 
 def _sum_kinds(*dicts: dict[str, int]) -> dict[str, int]:
@@ -101,30 +127,36 @@ def build_report(
     if sp.is_file():
         import yaml
 
-        scen = yaml.safe_load(sp.read_text()) or {}
+        try:
+            scen = yaml.safe_load(sp.read_bytes().decode("utf-8")) or {}
+        except (yaml.YAMLError, UnicodeDecodeError):
+            raise LogError(f"scenario {str(sp)!r}: not valid YAML (damaged file)") from None
+        if not isinstance(scen, dict):
+            raise LogError(f"scenario {str(sp)!r}: holds a {type(scen).__name__}, expected a mapping")
     fell, why, when = fall_check(tr)
     duration = float(tr["t"][-1] - tr["t"][0])
-    ticks = int(sim_sum.get("ticks", len(tr["t"])))
-    misses = int(sim_sum.get("counters", {}).get("deadline_misses", 0))
-    to_sim = sim_sum.get("frames_dropped", {})
-    to_ctl = ctl_sum.get("frames_dropped", {})
+    sim_src, ctl_src = str(run_dir / "sim_summary.json"), str(run_dir / "controller_summary.json")
+    ticks = _field(sim_sum, "ticks", int, len(tr["t"]), sim_src)
+    misses = _field(sim_sum, "counters.deadline_misses", int, 0, sim_src)
+    to_sim = _field(sim_sum, "frames_dropped", dict, {}, sim_src)
+    to_ctl = _field(ctl_sum, "frames_dropped", dict, {}, ctl_src)
     rep: dict[str, Any] = {
         "fell": fell,
         "fell_reason": why,
         "fell_at_s": when,
         "duration_s": duration,
-        "wall_s": float(sim_sum.get("wall_s", launcher_wall_s or 0.0)),
-        "realtime_factor": float(sim_sum.get("realtime_factor", 0.0)),
+        "wall_s": _field(sim_sum, "wall_s", float, launcher_wall_s or 0.0, sim_src),
+        "realtime_factor": _field(sim_sum, "realtime_factor", float, 0.0, sim_src),
         "deadline_miss_rate": misses / ticks if ticks else 0.0,
         "frames_dropped": _sum_kinds(to_sim, to_ctl),
         "frames_dropped_by_direction": {"to_sim": to_sim, "to_controller": to_ctl},
-        "policy": policy or ctl_sum.get("policy") or "",
+        "policy": policy or _field(ctl_sum, "policy", str, "", ctl_src),
         "scenario": scen.get("name", ""),
         "seed": scen.get("seed"),
         "base_height_final_m": float(tr["base_pos"][-1, 2]),
-        "watchdog_events": int(sim_sum.get("counters", {}).get("watchdog_events", 0)),
-        "tick_latency_us_p50": ctl_sum.get("tick_latency_us_p50"),
-        "tick_latency_us_p99": ctl_sum.get("tick_latency_us_p99"),
+        "watchdog_events": _field(sim_sum, "counters.watchdog_events", int, 0, sim_src),
+        "tick_latency_us_p50": _field(ctl_sum, "tick_latency_us_p50", float, None, ctl_src),
+        "tick_latency_us_p99": _field(ctl_sum, "tick_latency_us_p99", float, None, ctl_src),
     }
     if launcher_wall_s is not None:
         rep["launcher_wall_s"] = launcher_wall_s

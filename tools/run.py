@@ -122,6 +122,10 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
                 p.kill()
                 p.wait()
     wall = time.monotonic() - t0
+    if echo and sim_p.returncode != 0 and not interrupted:
+        echo(f"run: simulator {describe_exit(sim_p.returncode)} (see {out / 'sim.log'})")
+    if echo and ctl_died_first is None and ctl_p.returncode not in (0, None) and not interrupted:
+        echo(f"run: controller {describe_exit(ctl_p.returncode)} (see {out / 'controller.log'})")
     processes = {
         "sim": {"exit": describe_exit(sim_p.returncode), "returncode": sim_p.returncode},
         "controller": {"exit": describe_exit(ctl_p.returncode), "returncode": ctl_p.returncode},

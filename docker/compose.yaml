@@ -1,0 +1,184 @@
+# ultraslow on Docker Compose: Zenoh router, simulator, controller, trainer.
+#
+#   docker compose -f docker/compose.yaml up --build sim controller    # one run, 60 s realtime
+#   docker compose -f docker/compose.yaml run --rm controller ultraslow report /runs/compose
+#   docker compose -f docker/compose.yaml --profile train run --rm trainer
+#   docker compose -f docker/compose.yaml --profile can up sim-can controller-can   # real can0
+#
+# Zenoh topology (the CLI speaks peer mode only): the simulator listens on its own
+# container's port 7447, the router connects to it and listens on 7447 (published on the
+# host, so other hosts' controllers or tools can join), the controller connects to the
+# router. docs/deployment.md has the two-host and CAN set-ups. Variables: ROUTER_HOST
+# (controller's router, default zenoh-router), SIM_HOST and CAN_CHANNEL (CAN profile). Run folders live in the
+# named volume `runs` (truth.mcap from the simulator, run.mcap from the controller).
+#
+# tests/test_docker.py parses this file and runs the sim and controller command lines.
+
+name: ultraslow
+
+x-runtime: &runtime
+  image: ultraslow:runtime
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+    target: runtime
+  environment: &env
+    OPENBLAS_NUM_THREADS: "1"
+    OMP_NUM_THREADS: "1"
+    MKL_NUM_THREADS: "1"
+    PYTHONUNBUFFERED: "1"
+  stop_signal: SIGINT      # the processes close their MCAP logs on SIGINT/SIGTERM
+  stop_grace_period: 20s
+  restart: "no"
+
+services:
+  zenoh-router:
+    image: eclipse/zenoh:1.10.2        # same Zenoh release as eclipse-zenoh in constraints.txt
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./zenoh-router.json5:/etc/zenoh/router.json5:ro
+    ports:
+      - "7447:7447/tcp"
+    environment:
+      RUST_LOG: info
+    networks: [go2net]
+    restart: unless-stopped
+
+  sim:
+    <<: *runtime
+    command:
+      - ultraslow
+      - sim
+      - --scenario
+      - flat
+      - --clock
+      - realtime
+      - --duration
+      - "60"
+      - --endpoint
+      - tcp/0.0.0.0:7447
+      - --prefix
+      - go2
+      - --connect-timeout
+      - "300"
+      - --out
+      - /runs/compose
+    volumes:
+      - runs:/runs
+    networks: [go2net]
+    depends_on: [zenoh-router]
+
+  controller:
+    <<: *runtime
+    command:
+      - ultraslow
+      - controller
+      - --scenario
+      - flat
+      - --policy
+      - stand
+      - --duration
+      - "60"
+      - --endpoint
+      - tcp/${ROUTER_HOST:-zenoh-router}:7447
+      - --prefix
+      - go2
+      - --connect-timeout
+      - "300"
+      - --out
+      - /runs/compose
+    volumes:
+      - runs:/runs
+    networks: [go2net]
+    depends_on: [zenoh-router, sim]
+
+  trainer:
+    image: ultraslow:trainer
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: trainer
+    profiles: [train]
+    command:
+      - ultraslow
+      - train
+      - /runs/collect-lfrh
+      - --pair
+      - lfrh
+      - --out
+      - /models/lfrh
+    environment: *env
+    volumes:
+      - runs:/runs:ro
+      - models:/models
+    network_mode: none         # offline: logs in, weights and certificate out
+    restart: "no"
+
+  # CAN variant: motor frames on a real SocketCAN bus (bring it up on each host first:
+  # `ip link set can0 up type can bitrate 1000000`). SocketCAN interfaces belong to a network
+  # namespace, so these share the host's network; truth and footholds stay on Zenoh.
+  # Two hosts wired to one bus: `up sim-can` on host A, `SIM_HOST=<A> ... up controller-can`
+  # on host B. One host: CAN_CHANNEL=vcan0 (a real can0 alone has nobody to ACK frames).
+  sim-can:
+    <<: *runtime
+    profiles: [can]
+    network_mode: host
+    command:
+      - ultraslow
+      - sim
+      - --scenario
+      - flat
+      - --clock
+      - realtime
+      - --duration
+      - "60"
+      - --transport
+      - can
+      - --can-interface
+      - socketcan
+      - --can-channel
+      - ${CAN_CHANNEL:-can0}
+      - --endpoint
+      - tcp/0.0.0.0:7447
+      - --connect-timeout
+      - "300"
+      - --out
+      - /runs/compose-can
+    volumes:
+      - runs:/runs
+
+  controller-can:
+    <<: *runtime
+    profiles: [can]
+    network_mode: host
+    command:
+      - ultraslow
+      - controller
+      - --scenario
+      - flat
+      - --policy
+      - stand
+      - --duration
+      - "60"
+      - --transport
+      - can
+      - --can-interface
+      - socketcan
+      - --can-channel
+      - ${CAN_CHANNEL:-can0}
+      - --endpoint
+      - tcp/${SIM_HOST:-127.0.0.1}:7447
+      - --connect-timeout
+      - "300"
+      - --out
+      - /runs/compose-can
+    volumes:
+      - runs:/runs
+
+volumes:
+  runs:
+  models:
+
+networks:
+  go2net:
+    driver: bridge
