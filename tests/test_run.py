@@ -101,7 +101,7 @@ def test_ctrl_c_stops_both_processes_and_keeps_logs(tmp_path: Path) -> None:
         start_new_session=True,
     )
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (out / "truth.mcap").exists():
+    while time.monotonic() < deadline and not (out / "run.mcap").exists():
         time.sleep(0.1)
     time.sleep(2.0)
     os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
