@@ -113,7 +113,7 @@ def _sum_kinds(*dicts: dict[str, int]) -> dict[str, int]:
 
 
 def build_report(
-    run_dir: str | Path, policy: str | None = None, launcher_wall_s: float | None = None
+    run_dir: str | Path, policy: str | None = None, launcher_wall_s: float | None = None, plots: bool = True
 ) -> dict[str, Any]:
     """Every report key that the logs of ``run_dir`` support."""
     run_dir = Path(run_dir)
@@ -160,7 +160,91 @@ def build_report(
     }
     if launcher_wall_s is not None:
         rep["launcher_wall_s"] = launcher_wall_s
+    if (run_dir / "run.mcap").is_file():
+        rep.update(controller_metrics(run_dir, tr, plots=plots))
     return rep
+
+
+def _stack(msgs: list[tuple[float, dict[str, Any]]], key: str) -> np.ndarray:
+    return np.array([m[key] for _, m in msgs], dtype=float)
+
+
+def controller_metrics(run_dir: Path, tr: dict[str, np.ndarray], plots: bool = True) -> dict[str, Any]:
+    """Metrics against the reference the controller logged, measured on ground truth."""
+    from tools import metrics as M
+
+    topics = ["/reference", "/mode", "/estimate", "/gait/touchdown"]
+    logs = read_topics(run_dir / "run.mcap", topics)
+    out: dict[str, Any] = {}
+    modes_msgs = logs["/mode"]
+    t_end = float(tr["t"][-1])
+    if modes_msgs:
+        t_mode = np.array([t for t, _ in modes_msgs])
+        modes = M.Intervals.from_series(t_mode, [m["mode"] for _, m in modes_msgs], t_end)
+    else:
+        modes = M.Intervals([])
+    out["two_leg_hold_s"] = M.two_leg_holds(modes)
+    out["steps"] = sum(1 for lab, _, _ in modes.items if lab.startswith(M.TWO_LEG_PREFIX))
+    out["cycles"] = out["steps"] // 2
+    ref = logs["/reference"]
+    if ref:
+        t_ref = np.array([t for t, _ in ref])
+        com_ref = _stack(ref, "p_com_d")
+        err = M.com_errors(tr["t"], tr["com_pos"], t_ref, com_ref)
+        out.update(M.com_stats(err))
+        in_hold = np.array([m.get("pair", "") != "" and not all(m.get("support", [True] * 4)) for _, m in ref])
+        hold_stats = M.com_stats(err[in_hold])
+        out["com_rmse_hold_m"] = hold_stats["com_rmse_m"]
+        out["com_max_hold_m"] = float(np.max(err[in_hold])) if np.any(in_hold) else float("nan")
+        out["switch_error_max_m"] = M.switch_error_max(t_ref, err, modes.switches())
+        support = np.array([m["support"] for _, m in ref], dtype=bool)
+        out["support_slip_max_m"], _ = M.support_slip_max(tr["t"], tr["feet_pos"], t_ref, support)
+        i0 = M.align(tr["t"], t_ref[:1])[0]
+        out["distance_m"] = float(tr["com_pos"][-1, 0] - tr["com_pos"][i0, 0])
+        if plots:
+            from tools.plots import plot_com_error
+
+            plot_com_error(run_dir / "com_error.png", t_ref, err, modes)
+    tds = [m for _, m in logs["/gait/touchdown"]]
+    if tds:
+        pe = M.placement_errors(tds, tr["t"], tr["feet_pos"])
+        out["foot_placement_error_mean_m"] = float(np.mean(pe))
+        out["foot_placement_error_max_m"] = float(np.max(pe))
+        if plots:
+            from tools.plots import plot_placement_errors
+
+            plot_placement_errors(run_dir / "placement.png", pe, [int(m["leg"]) for m in tds])
+    est = logs["/estimate"]
+    if est:
+        out.update(estimator_accuracy(tr, est))
+    if plots:
+        from tools.plots import plot_trajectories_3d
+
+        fh = read_topics(run_dir / "truth.mcap", ["/terrain/footholds"])["/terrain/footholds"]
+        footholds = fh[-1][1]["footholds"] if fh else []
+        plot_trajectories_3d(run_dir / "trajectories_3d.png", tr["com_pos"], tr["feet_pos"], footholds)
+    return out
+
+
+def estimator_accuracy(tr: dict[str, np.ndarray], est: list[tuple[float, dict[str, Any]]]) -> dict[str, float]:
+    """The estimator against ground truth: base position drift, velocity RMSE, orientation error."""
+    from tools.metrics import align
+
+    t_est = np.array([t for t, _ in est])
+    i = align(tr["t"], t_est)
+    p_err = _stack(est, "p") - tr["base_pos"][i]
+    v_err = _stack(est, "v") - tr["base_linvel"][i]
+    q_est = _stack(est, "quat")
+    q_true = tr["base_quat"][i]
+    dots = np.clip(np.abs(np.sum(q_est * q_true, axis=1)) / np.linalg.norm(q_est, axis=1), 0.0, 1.0)
+    rot_err = 2.0 * np.arccos(dots)
+    drift = np.linalg.norm(p_err - p_err[0], axis=1)
+    return {
+        "estimator_pos_drift_max_m": float(np.max(drift)),
+        "estimator_pos_err_max_m": float(np.max(np.linalg.norm(p_err, axis=1))),
+        "estimator_vel_rmse_m_s": float(np.sqrt(np.mean(np.sum(v_err**2, axis=1)))),
+        "estimator_rot_err_max_rad": float(np.max(rot_err)),
+    }
 
 
 _SUMMARY_KEYS = (
@@ -186,6 +270,13 @@ _SUMMARY_KEYS = (
     "cycles",
     "distance_m",
     "two_leg_hold_s",
+    "com_rmse_hold_m",
+    "com_max_hold_m",
+    "estimator_pos_drift_max_m",
+    "estimator_vel_rmse_m_s",
+    "estimator_rot_err_max_rad",
+    "tick_latency_us_p50",
+    "tick_latency_us_p99",
 )
 
 
