@@ -1,51 +1,114 @@
 """The controller's core: decoded state in, joint command out, no I/O.
 
 Modes: STAND (joint PD, from standing or lying), FOUR_LEG, TWO_LEG_<pair>, DAMP (fault).
-The policy chosen on the command line decides which modes are used; ``stand`` only holds the
-home pose.
+The policy chosen on the command line decides which modes are used:
+
+* ``stand`` only holds the home pose (joint PD).
+* ``vbl`` runs the scenario's balance schedule (:mod:`controller.schedule`) with the VBL-QP
+  teacher (:mod:`controller.balance`) in FOUR_LEG and TWO_LEG modes: estimator
+  (:mod:`estimator.kf`) → robot model (:mod:`controller.robot_model`) → payload correction
+  (:mod:`controller.payload`) → schedule → teacher.
+* ``nn`` is the same, with the two-leg δu of each pair from its network
+  (:mod:`controller.nn_policy`); it needs one trained model per pair (``nn_models``).
+
+Payload: each four-leg settle's measured foot forces give the mass and CoM offset
+(:func:`controller.payload.estimate`, adopted when the settle ends, before the next shift is
+anchored); during a two-leg hold :func:`controller.payload.adapt_on_line` refines the offset
+normal to the support line.
+
+Fallbacks: the teacher's repeated failures or a missed touchdown put the schedule in FAULT,
+which runs STAND (joint PD to home from wherever the legs are); an estimated fall (tilt
+beyond ``fall_tilt_rad`` or base below ``fall_height_m``) switches to DAMP and stays there.
+
+Log topics of the balance policies (``info`` of :meth:`Controller.step`, JSON-ready):
+``/estimate``, ``/com_model``, ``/reference``, ``/e``, ``/du`` (δf of all four feet, 12, zero for
+swing feet), ``/u`` (f_world 4×3 flattened), ``/qp``, ``/mode``, and ``/payload`` when the
+payload estimate changes.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from enum import Enum
+from pathlib import Path
 
 import numpy as np
 
+from controller import schedule as sched
+from controller.balance import BalanceConfig, BalanceController, BalanceOutput, BodyEstimate, DuPolicy, yaw_of
+from controller.payload import (
+    PayloadAccumulator,
+    PayloadConfig,
+    PayloadEstimate,
+    accumulate,
+    adapt_on_line,
+    estimate,
+)
+from controller.robot_model import ModelState, RobotModel
+from controller.schedule import Mode, Phase, ScheduleConfig, ScheduleEvents, ScheduleState
+from controller.so3 import rot_to_quat
+from estimator.config import EstimatorConfig
+from estimator.kf import Estimate, LegKalmanEstimator
 from go2 import wire
-from go2.constants import N_MOTORS, TICK_UNIT_S
+from go2.constants import CONTROL_DT, N_MOTORS, PAIRS, TICK_UNIT_S
 from go2.scenario import Scenario
 
 from .stand import JointCommand, StandConfig, StandMemory, stand_command
 
 POLICIES = ("stand", "vbl", "nn")
 
+__all__ = [
+    "POLICIES",
+    "Controller",
+    "ControllerConfig",
+    "ControllerError",
+    "ControllerMemory",
+    "Mode",
+]
+
 
 class ControllerError(ValueError):
     """Bad controller configuration (one line: field, value, allowed)."""
 
 
-class Mode(str, Enum):
-    STAND = "STAND"
-    FOUR_LEG = "FOUR_LEG"
-    TWO_LEG_LFRH = "TWO_LEG_lfrh"
-    TWO_LEG_RFLH = "TWO_LEG_rflh"
-    DAMP = "DAMP"
+def _default_estimator() -> EstimatorConfig:
+    # A long gap between two states (link outage) is predicted through instead of refused.
+    return EstimatorConfig(max_dt=1.0)
 
 
 @dataclass(frozen=True)
 class ControllerConfig:
+    """policy: stand | vbl | nn; stand: STAND gains; damp_kd: DAMP gain [N·m·s/rad];
+    schedule, balance, estimator, payload: the balance policies' parts; nn_models: (pair,
+    model file) for ``nn``; fall_tilt_rad [rad], fall_height_m [m]: estimated fall → DAMP."""
+
     policy: str = "stand"
     stand: StandConfig = field(default_factory=StandConfig)
     damp_kd: float = 2.0  # [N·m·s/rad]
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    balance: BalanceConfig = field(default_factory=BalanceConfig)
+    estimator: EstimatorConfig = field(default_factory=_default_estimator)
+    payload: PayloadConfig = field(default_factory=PayloadConfig)
+    nn_models: tuple[tuple[str, str], ...] = ()
+    fall_tilt_rad: float = 0.8
+    fall_height_m: float = 0.15
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
             raise ControllerError(f"policy: {self.policy!r} is not allowed; allowed: {', '.join(POLICIES)}")
+        for item in self.nn_models:
+            if len(item) != 2 or item[0] not in PAIRS:
+                raise ControllerError(
+                    f"nn_models: {item!r} is not allowed; allowed: (pair, path) with pair in {', '.join(PAIRS)}"
+                )
 
     @staticmethod
-    def for_scenario(sc: Scenario, policy: str) -> ControllerConfig:
-        return ControllerConfig(policy=policy)
+    def for_scenario(sc: Scenario, policy: str, models_dir: str | Path | None = None) -> ControllerConfig:
+        """The configuration for a scenario's gait; ``nn`` takes ``<models_dir>/<pair>.npz``."""
+        models: tuple[tuple[str, str], ...] = ()
+        if models_dir is not None:
+            models = tuple((p, str(Path(models_dir) / f"{p}.npz")) for p in PAIRS)
+        return ControllerConfig(policy=policy, schedule=ScheduleConfig.from_gait(sc.gait), nn_models=models)
 
 
 @dataclass
@@ -56,12 +119,56 @@ class ControllerMemory:
     mode: Mode = Mode.STAND
     stand: StandMemory | None = None
     mode_log: list[tuple[float, str, str]] = field(default_factory=list)  # (t, mode, why)
+    phase_log: list[tuple[float, str, str]] = field(default_factory=list)  # (t, phase, why)
+    schedule: ScheduleState | None = None
+    fallback: StandMemory | None = None
+    estimate: Estimate | None = None
+    payload: PayloadEstimate | None = None
+    payload_acc: PayloadAccumulator = field(default_factory=PayloadAccumulator)
+    payload_window: bool = False
+    payload_log: list[dict] = field(default_factory=list)
+
+
+def _load_networks(cfg: ControllerConfig) -> dict[str, DuPolicy]:
+    if not cfg.nn_models:
+        raise ControllerError(
+            "policy: 'nn' needs a trained network per pair (nn_models is empty; "
+            f"pairs {', '.join(PAIRS)}); train them with `ultraslow train` or use --policy vbl"
+        )
+    from controller.nn_policy import ModelError, load_model  # noqa: PLC0415 (only for nn)
+
+    nets: dict[str, DuPolicy] = {}
+    for pair, path in cfg.nn_models:
+        try:
+            policy, _cert, meta = load_model(path)
+        except ModelError as exc:
+            raise ControllerError(f"nn_models[{pair}]: {exc}") from None
+        if meta.get("pair") not in (None, pair):
+            raise ControllerError(f"nn_models[{pair}]: {path} is a network for {meta.get('pair')!r}")
+        nets[pair] = policy
+    missing = [p for p in PAIRS if p not in nets]
+    if missing:
+        raise ControllerError(f"nn_models: no network for {', '.join(missing)}; allowed: one per pair")
+    return nets
+
+
+def _arr(a: np.ndarray) -> list[float]:
+    return np.round(np.ravel(a), 7).tolist()
 
 
 class Controller:
     def __init__(self, cfg: ControllerConfig) -> None:
         self.cfg = cfg
         self.mem = ControllerMemory()
+        self.robot: RobotModel | None = None
+        self.estimator: LegKalmanEstimator | None = None
+        self.teacher: BalanceController | None = None
+        if cfg.policy in ("vbl", "nn"):
+            networks = _load_networks(cfg) if cfg.policy == "nn" else None
+            self.robot = RobotModel()
+            self.estimator = LegKalmanEstimator(cfg.estimator)
+            self.teacher = BalanceController(cfg.balance, self.robot, networks)
+            self.mem.payload = PayloadEstimate(mass_kg=self.robot.mass_kg)
 
     @property
     def t(self) -> float:
@@ -75,6 +182,14 @@ class Controller:
     def mode_history(self) -> list[dict]:
         return [{"t": t, "mode": m, "why": w} for t, m, w in self.mem.mode_log]
 
+    def phase_history(self) -> list[dict]:
+        """Schedule phases entered: ``[{"t", "phase", "why"}]`` (balance policies)."""
+        return [{"t": t, "phase": p, "why": w} for t, p, w in self.mem.phase_log]
+
+    def payload_history(self) -> list[dict]:
+        """Payload estimates adopted: ``[{"t", "mass_kg", "offset_yaw_m", "n_samples"}]``."""
+        return list(self.mem.payload_log)
+
     def step(self, st: wire.State, footholds: bytes | None = None) -> tuple[JointCommand, dict[str, dict]]:
         """One control tick. Returns the command and log records ``{topic: message}``."""
         self.mem.t = st.tick * TICK_UNIT_S
@@ -82,10 +197,164 @@ class Controller:
         if self.mem.stand is None:
             self.mem.stand = StandMemory(t0=self.mem.t, q0=np.asarray(st.q, dtype=float).copy())
             self._switch(Mode.STAND, "start")
-        if self.mem.mode == Mode.DAMP:
-            z = np.zeros(N_MOTORS)
-            jc = JointCommand(p_des=st.q.copy(), v_des=z, kp=z, kd=np.full(N_MOTORS, self.cfg.damp_kd), t_ff=z)
+        if self.cfg.policy == "stand":
+            jc = self._damp(st) if self.mem.mode == Mode.DAMP else stand_command(
+                self.cfg.stand, self.mem.stand, self.mem.t
+            )
         else:
-            jc = stand_command(self.cfg.stand, self.mem.stand, self.mem.t)
-        info["/mode"] = {"mode": self.mem.mode.value, "policy": self.cfg.policy}
+            jc = self._step_balance(st, info)
+        mode_info = {"mode": self.mem.mode.value, "policy": self.cfg.policy}
+        if self.mem.schedule is not None:
+            mode_info["phase"] = self.mem.schedule.phase.value
+        info["/mode"] = mode_info
         return jc, info
+
+    # ---- balance policies ----------------------------------------------------------------
+    def _damp(self, st: wire.State) -> JointCommand:
+        z = np.zeros(N_MOTORS)
+        return JointCommand(p_des=st.q.copy(), v_des=z, kp=z, kd=np.full(N_MOTORS, self.cfg.damp_kd), t_ff=z)
+
+    def _estimate(self, st: wire.State) -> Estimate:
+        assert self.estimator is not None
+        last = self.mem.estimate
+        if last is not None and self.mem.t <= last.t:
+            return last  # the same state again (a republished first message): nothing new
+        est = self.estimator.update(self.mem.t, st.q, st.dq, st.quat, st.gyro, st.acc, st.foot_force)
+        self.mem.estimate = est
+        return est
+
+    def _events(self, est: Estimate, ms: ModelState, p_com: np.ndarray, foot_force: np.ndarray) -> ScheduleEvents:
+        return ScheduleEvents(
+            t=self.mem.t,
+            p_com_xy=p_com[:2].copy(),
+            p_contact_world=ms.p_contact_world,
+            p_feet_base=ms.p_feet_base,
+            p_base_world=est.p_base_world,
+            R_world_base=est.R_world_base,
+            foot_force_n=foot_force,
+        )
+
+    def _finish_payload_window(self, ms: ModelState) -> None:
+        mem = self.mem
+        assert self.robot is not None
+        new, why = estimate(self.cfg.payload, mem.payload_acc, self.robot.mass_kg)
+        entry = {"t": mem.t, "ok": new is not None, "why": why, "n_samples": mem.payload_acc.n}
+        if new is not None:
+            mem.payload = new
+            entry.update(mass_kg=new.mass_kg, offset_yaw_m=list(new.offset_yaw_m))
+        mem.payload_log.append(entry)
+        mem.payload_acc = PayloadAccumulator()
+        mem.payload_window = False
+
+    def _step_balance(self, st: wire.State, info: dict[str, dict]) -> JointCommand:
+        assert self.robot is not None and self.teacher is not None and self.mem.payload is not None
+        cfg, mem = self.cfg, self.mem
+        t = mem.t
+        est = self._estimate(st)
+        ms = self.robot.update(est.p_base_world, est.quat_wxyz, est.v_base_world, est.w_base, st.q, st.dq)
+        yaw = yaw_of(est.R_world_base)
+        p_com = mem.payload.com_world(ms.p_com_world, yaw)
+        info["/estimate"] = {
+            "p": _arr(est.p_base_world),
+            "v": _arr(est.v_base_world),
+            "quat": _arr(est.quat_wxyz),
+            "w": _arr(est.w_base),
+            "contact": [bool(c) for c in est.contact],
+        }
+        if mem.mode == Mode.DAMP:
+            return self._damp(st)
+        tilt = math.acos(min(1.0, max(-1.0, float(est.R_world_base[2, 2]))))
+        if tilt > cfg.fall_tilt_rad or est.p_base_world[2] < cfg.fall_height_m:
+            self._switch(Mode.DAMP, f"fall: tilt {tilt:.2f} rad, base height {est.p_base_world[2]:.3f} m")
+            return self._damp(st)
+
+        # Schedule (pure): finish the payload window before a settle ends so that the next
+        # phase starts from the corrected CoM.
+        s_old = mem.schedule if mem.schedule is not None else sched.initial_state(t)
+        if mem.schedule is None:
+            mem.phase_log.append((t, s_old.phase.value, s_old.why))
+        ev = self._events(est, ms, p_com, st.foot_force)
+        s_new = sched.advance(cfg.schedule, s_old, ev)
+        if mem.payload_window and s_new.phase != s_old.phase:
+            self._finish_payload_window(ms)
+            p_com = mem.payload.com_world(ms.p_com_world, yaw)
+            info["/payload"] = dict(mem.payload_log[-1])
+            ev = self._events(est, ms, p_com, st.foot_force)
+            s_new = sched.advance(cfg.schedule, s_old, ev)
+        plan = sched.plan(cfg.schedule, s_new, ev)
+        if s_new.phase != s_old.phase:
+            mem.phase_log.append((t, s_new.phase.value, s_new.why))
+        mem.schedule = s_new
+        self._switch(plan.mode, s_new.why)
+        if plan.payload_window:
+            mem.payload_acc = accumulate(
+                cfg.payload, mem.payload_acc, st.foot_force, ms.p_contact_world, ms.p_com_world, ms.v_com_world, yaw
+            )
+            mem.payload_window = True
+
+        info["/com_model"] = {
+            "p_com": _arr(p_com),
+            "p_com_model": _arr(ms.p_com_world),
+            "v_com": _arr(ms.v_com_world),
+            "mass_kg": mem.payload.mass_kg,
+            "offset_yaw_m": list(mem.payload.offset_yaw_m),
+        }
+        if plan.mode == Mode.STAND:
+            if s_new.phase == Phase.FAULT:
+                if mem.fallback is None:
+                    mem.fallback = StandMemory(t0=t, q0=np.asarray(st.q, dtype=float).copy())
+                return stand_command(cfg.stand, mem.fallback, t)
+            assert mem.stand is not None
+            return stand_command(cfg.stand, mem.stand, t)
+
+        if (
+            plan.mode in (Mode.TWO_LEG_LFRH, Mode.TWO_LEG_RFLH)
+            and plan.phase == Phase.HOLD
+            and plan.t_phase >= cfg.payload.hold_wait_s
+            and plan.line_legs is not None
+        ):
+            a, b = plan.line_legs
+            mem.payload = adapt_on_line(
+                cfg.payload, mem.payload, p_com, ms.p_contact_world[a], ms.p_contact_world[b], yaw, CONTROL_DT
+            )
+        body = BodyEstimate(
+            p_com_world=p_com,
+            v_com_world=ms.v_com_world,
+            mass_kg=mem.payload.mass_kg,
+            I_com_world=ms.I_com_world,
+            R_world_base=est.R_world_base,
+            w_base=est.w_base,
+        )
+        jc, out = self.teacher.tick(plan, ms, body, st.q, st.dq)
+        self._log_balance(info, plan, out)
+        if out.failed:
+            why = f"force control failed {self.cfg.balance.qp_fail_limit} ticks in a row (last: {out.failure})"
+            mem.schedule = sched.fault(s_new, t, why)
+            mem.phase_log.append((t, Phase.FAULT.value, why))
+            self._switch(Mode.STAND, why)
+        return jc
+
+    def _log_balance(self, info: dict[str, dict], plan: sched.PhasePlan, out: BalanceOutput) -> None:
+        ref = out.ref
+        info["/reference"] = {
+            "p_com_d": _arr(ref.p_com_world),
+            "v_com_d": _arr(ref.v_com_world),
+            "quat_d": _arr(rot_to_quat(ref.R_world_base)),
+            "pair": plan.pair or "",
+            "phase": plan.phase.value,
+            "support": [bool(x) for x in plan.support],
+            "load": _arr(plan.load),
+        }
+        info["/e"] = {"e": _arr(out.e)}
+        info["/du"] = {"du": _arr(out.delta_f), "source": out.source}
+        info["/u"] = {"f_world": _arr(out.f_world)}
+        qp = out.qp
+        info["/qp"] = {
+            "status": qp.status if qp is not None else out.source,
+            "ok": bool(qp.ok) if qp is not None else out.source == "nn",
+            "iterations": int(qp.iterations) if qp is not None else 0,
+            "solve_us": round(qp.solve_time_s * 1e6, 1) if qp is not None else 0.0,
+            "riccati": out.riccati_solved,
+            "failure": out.failure,
+        }
+

@@ -1,0 +1,495 @@
+"""The VBL-QP teacher tick: estimate + model + plan → ground reaction forces → joint command.
+
+Per tick (DESIGN.md "The mathematics" and the feasibility findings):
+
+1. Reference (:func:`build_reference`): CoM xy from the plan (anchor, blend towards the support
+   line, the line point **re-projected onto the current support feet every tick**), CoM height
+   and yaw held from the first force-controlled tick, R_d yaw-only (level), ω_d = 0, v_d = 0
+   except while a shift moves the reference (its rate is fed forward; zero in two-leg mode).
+2. e (12) = error_state of the whole-robot rigid body (payload-corrected CoM, its velocity,
+   base orientation, body rate) against the reference.
+3. f_ref from ``reference_forces`` on the loaded feet. The QP chooses the forces of the plan's
+   support feet; a foot being unloaded before a lift or reloaded after a touchdown is outside
+   the support and gets an imposed vertical force, its load factor λ times its all-feet share,
+   while the support feet carry λ·(all-feet split) + (1 − λ)·(support-only split). So the
+   two-leg controller is already in charge while the lifting feet's forces ramp to zero, and
+   nothing jumps at lift-off. On four support feet an integral term on the CoM error is added
+   (rolling friction of the feet and joint stiction act like a dead band of several N there);
+   it decays on two feet.
+4. A, B from ``vbl_matrices`` with r_i = contact point − CoM and the composite inertia about the
+   CoM (A with every loaded foot's force, B with the support feet's columns); P from
+   ``riccati``, re-solved every ``riccati_every`` ticks and on a support change. Between solves
+   B is rebuilt each tick from J⁻¹R_dᵀ cached at the solve (:func:`input_matrix`). Four feet
+   use ``q_diag_four`` (stiffer CoM position), two feet ``q_diag`` (the findings' weights).
+5. δf from ``ForceQP.solve`` (or, in two-leg mode with a network for the pair, δu from the
+   network and a runtime guard onto the friction pyramid and force bounds).
+6. Stance legs: τ = −J_footᵀR_bᵀf + the legs' bias torques (gravity, velocity terms) + the
+   model's joint damping b·q̇ and dry friction F_c·tanh(q̇/v_s) fed forward, sent as ``t_ff``
+   with kp = 0 and a small kd. Swing legs: joint PD on the IK of the plan's foot target, the
+   IK of its velocity as v_des, the legs' bias torques as ``t_ff``.
+
+Failures are explicit. A QP that does not say "solved", or a reference-force or model error,
+keeps the previous tick's forces (restricted to the current support) for that tick and counts
+one failure; ``qp_fail_limit`` consecutive failures are reported in :class:`BalanceOutput`
+(``failed``), and the caller (``controller.core``) then leaves the schedule for its fallback,
+STAND (joint PD to the home pose: with all feet brought down that is the safest posture; DAMP
+is kept for a fall). A Riccati failure keeps the previous P (and counts as a failure when
+there is none).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller.force_qp import ForceQP, ForceQPConfig, QPResult
+from controller.robot_model import ModelState, RobotModel, stance_torques
+from controller.schedule import PhasePlan
+from controller.so3 import hat, yaw_rot
+from controller.stand import JointCommand
+from controller.vbl import (
+    Q_DIAG_DEFAULT,
+    Reference,
+    RigidBodyState,
+    VblError,
+    error_state,
+    lqr_weights,
+    reference_forces,
+    riccati,
+    vbl_matrices,
+)
+from go2.constants import CONTROL_DT, E_P, E_V, E_W, F_MAX, F_MIN, GRAVITY, N_E, N_LEGS, N_MOTORS
+from go2.kinematics import KinematicsError, leg_ik
+
+#: A two-leg δu source: e (12,) → δu (6,) [N] of the two stance feet, interface order.
+DuPolicy = Callable[[np.ndarray], np.ndarray]
+
+
+class BalanceError(ValueError):
+    """Bad balance configuration (one line: field, value, what is allowed)."""
+
+
+@dataclass(frozen=True)
+class BalanceConfig:
+    """Weights, limits and leg gains of the VBL-QP teacher.
+
+    q_diag: LQR state weights for [p, v, e_R, ω body] (12,) on two feet (the findings');
+    q_diag_four: the same on three or four feet (CoM position 10× stiffer: with four feet the
+    CoM must reach the support diagonal within a millimetre before a lift); r_weight: R = r·I
+    per force component; smoothing: weight on δu − δu_prev; mu: friction coefficient assumed
+    by the QP (below the ground's 0.8: margin); f_min, f_max: normal force bounds [N];
+    riccati_every: ticks between Riccati solves; stance_kd: joint damping gain on stance legs
+    [N·m·s/rad]; swing_kp [N·m/rad], swing_kd [N·m·s/rad]: swing-leg joint PD; damping_comp,
+    friction_comp: fractions of the model's joint damping and dry friction fed forward on
+    stance legs; friction_vel_rad_s: velocity scale of the smooth sign tanh(q̇/v_s) [rad/s];
+    qp_fail_limit: consecutive failed ticks that end force control; ki_com: integral gain on
+    the CoM position error on four feet [N/(m·s)] per axis; f_int_max_n: its bound [N];
+    int_decay_s: its decay time constant on two feet [s].
+    """
+
+    q_diag: tuple[float, ...] = tuple(float(v) for v in Q_DIAG_DEFAULT)
+    q_diag_four: tuple[float, ...] = (2e5, 2e5, 5e4, 2e3, 2e3, 2e3, 3e4, 3e4, 3e4, 3e3, 3e3, 3e3)
+    r_weight: float = 1.0
+    smoothing: float = 1e-3
+    mu: float = 0.6
+    f_min: float = F_MIN
+    f_max: float = F_MAX
+    riccati_every: int = 25
+    stance_kd: float = 0.5
+    swing_kp: float = 60.0
+    swing_kd: float = 2.0
+    damping_comp: float = 1.0
+    friction_comp: float = 1.0
+    friction_vel_rad_s: float = 0.02
+    qp_fail_limit: int = 5
+    ki_com: tuple[float, float, float] = (3000.0, 3000.0, 1000.0)
+    f_int_max_n: float = 15.0
+    int_decay_s: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in ("q_diag", "q_diag_four"):
+            qd = getattr(self, name)
+            if len(qd) != N_E or any(not (math.isfinite(v) and v >= 0.0) for v in qd):
+                raise BalanceError(f"balance.{name}: {qd!r} is not allowed (needs {N_E} finite values >= 0)")
+        positive = ("r_weight", "mu", "f_max", "friction_vel_rad_s", "int_decay_s")
+        for name in positive:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise BalanceError(f"balance.{name}: {v!r} is not allowed (needs a finite value > 0)")
+        nonneg = ("smoothing", "f_min", "stance_kd", "swing_kp", "swing_kd", "damping_comp", "friction_comp",
+                  "f_int_max_n")
+        for name in nonneg:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise BalanceError(f"balance.{name}: {v!r} is not allowed (needs a finite value >= 0)")
+        if len(self.ki_com) != 3 or any(not (math.isfinite(v) and v >= 0.0) for v in self.ki_com):
+            raise BalanceError(f"balance.ki_com: {self.ki_com!r} is not allowed (needs 3 finite values >= 0)")
+        if not self.f_min < self.f_max:
+            raise BalanceError(f"balance.f_min: {self.f_min!r} is not allowed (needs < f_max = {self.f_max})")
+        if self.riccati_every < 1 or self.qp_fail_limit < 1:
+            raise BalanceError(
+                f"balance.riccati_every, qp_fail_limit: {self.riccati_every}, {self.qp_fail_limit} "
+                "are not allowed (need >= 1)"
+            )
+        if self.stance_kd > 10.0 or self.swing_kd > 10.0 or self.swing_kp > 500.0:
+            raise BalanceError(
+                f"balance gains kp {self.swing_kp}, kd {self.stance_kd}/{self.swing_kd} are not allowed "
+                "(the wire carries kp <= 500, kd <= 10)"
+            )
+
+    def qp_config(self) -> ForceQPConfig:
+        return ForceQPConfig(
+            mu=self.mu, f_min=self.f_min, f_max=self.f_max, r_weight=self.r_weight, smoothing=self.smoothing
+        )
+
+
+@dataclass
+class BalanceMemory:
+    """What the teacher remembers between ticks (explicit, loggable).
+
+    P: Riccati solution (None before the first); P_support: the support set it was solved
+    for; ticks_since_riccati; f_prev, delta_f_prev: last applied forces and increments (4, 3)
+    [N]; fail_count: consecutive failed ticks; f_int: the four-foot integral term, total
+    force [N, world] (3,); z_d, yaw_d: CoM height [m] and yaw [rad] held as reference (None
+    until the first tick).
+    """
+
+    P: np.ndarray | None = None
+    P_support: tuple[bool, ...] | None = None
+    ticks_since_riccati: int = 0
+    f_prev: np.ndarray = field(default_factory=lambda: np.zeros((N_LEGS, 3)))
+    delta_f_prev: np.ndarray = field(default_factory=lambda: np.zeros((N_LEGS, 3)))
+    fail_count: int = 0
+    f_int: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    z_d: float | None = None
+    yaw_d: float | None = None
+
+
+@dataclass(frozen=True)
+class BodyEstimate:
+    """The whole-robot rigid body as the controller sees it: payload-corrected CoM [m, world],
+    its velocity [m/s, world], mass [kg], composite inertia about the CoM [kg·m², world],
+    base orientation and body rate [rad/s]."""
+
+    p_com_world: np.ndarray
+    v_com_world: np.ndarray
+    mass_kg: float
+    I_com_world: np.ndarray
+    R_world_base: np.ndarray
+    w_base: np.ndarray
+
+
+@dataclass(frozen=True)
+class BalanceOutput:
+    """One teacher tick's results, for the log and the caller.
+
+    ref: the reference; e (12,); delta_f, f_world (4, 3) [N] (zero rows for swing feet);
+    qp: the QP result (None when a network gave δu or the tick failed before the QP);
+    source: "qp" | "nn" | "previous" (forces kept after a failure); riccati_solved: P was
+    re-solved this tick; failure: text of this tick's failure ("" if none); failed: the
+    consecutive-failure limit was reached; support: the feet whose forces were chosen (4,).
+    """
+
+    ref: Reference
+    e: np.ndarray
+    delta_f: np.ndarray
+    f_world: np.ndarray
+    qp: QPResult | None
+    source: str
+    riccati_solved: bool
+    failure: str
+    failed: bool
+    support: np.ndarray
+
+
+def yaw_of(R: np.ndarray) -> float:
+    """Yaw [rad] of a rotation (heading of the body x axis in the world xy plane)."""
+    return math.atan2(float(R[1, 0]), float(R[0, 0]))
+
+
+def build_reference(
+    plan: PhasePlan, p_contact_world: np.ndarray, z_d: float, yaw_d: float
+) -> Reference:
+    """The rigid-body reference of this tick (module docstring, step 1).
+
+    p_contact_world (4, 3) [m]: current foot contact points (the support line is re-projected
+    onto them); z_d [m], yaw_d [rad]: held CoM height and heading.
+    """
+    p = np.empty(3)
+    v = np.zeros(3)
+    p[:2] = plan.com_anchor_xy
+    if plan.line_legs is not None and plan.com_blend > 0.0:
+        a, b = plan.line_legs
+        pa, pb = p_contact_world[a, :2], p_contact_world[b, :2]
+        line_pt = pa + plan.line_frac * (pb - pa)
+        p[:2] = plan.com_anchor_xy + plan.com_blend * (line_pt - plan.com_anchor_xy)
+        v[:2] = plan.com_blend_rate * (line_pt - plan.com_anchor_xy)
+    p[2] = z_d
+    return Reference(p_com_world=p, v_com_world=v, R_world_base=yaw_rot(yaw_d), w_world=np.zeros(3))
+
+
+def inertia_map(I_com_world: np.ndarray, R_d: np.ndarray) -> np.ndarray:
+    """J⁻¹R_dᵀ (3, 3) with J = R_dᵀ I R_d the body-frame composite inertia [1/(kg·m²)]."""
+    J_body = R_d.T @ I_com_world @ R_d
+    return np.linalg.solve(J_body, R_d.T)
+
+
+def input_matrix(mass_kg: float, JiRt: np.ndarray, r_feet_world: np.ndarray) -> np.ndarray:
+    """B (12, 3n) of the VBL model (``vbl_matrices``'s B): B[v, i] = I/m, B[ω, i] = J⁻¹R_dᵀ[r_i]^.
+
+    mass_kg [kg]; JiRt from :func:`inertia_map`; r_feet_world (n, 3) [m] foot − CoM.
+    """
+    n = r_feet_world.shape[0]
+    B = np.zeros((N_E, 3 * n))
+    for i in range(n):
+        c = 3 * i
+        B[E_V, c : c + 3] = np.eye(3) / mass_kg
+        B[E_W, c : c + 3] = JiRt @ hat(r_feet_world[i])
+    return B
+
+
+def guard_forces(f_world: np.ndarray, support: np.ndarray, mu: float, f_lo: np.ndarray, f_hi: np.ndarray) -> np.ndarray:
+    """Clip forces (4, 3) [N] onto the inscribed friction pyramid and per-foot normal bounds;
+    rows of non-support feet become zero (the runtime guard of a network's δu)."""
+    out = np.zeros((N_LEGS, 3))
+    c = mu / math.sqrt(2.0)
+    for leg in np.flatnonzero(support):
+        fz = min(max(float(f_world[leg, 2]), float(f_lo[leg])), float(f_hi[leg]))
+        lim = c * fz
+        out[leg] = (min(max(float(f_world[leg, 0]), -lim), lim), min(max(float(f_world[leg, 1]), -lim), lim), fz)
+    return out
+
+
+class BalanceController:
+    """The VBL-QP teacher (module docstring). Holds the OSQP workspace; state is in ``mem``.
+
+    cfg: weights, limits, gains; robot: the controller's model (its joint damping and dry
+    friction are fed forward); networks: optional per-pair δu sources for two-leg mode
+    (``{"lfrh": policy, "rflh": policy}``), the hook for the neural controllers.
+    """
+
+    def __init__(
+        self, cfg: BalanceConfig, robot: RobotModel, networks: dict[str, DuPolicy] | None = None
+    ) -> None:
+        self.cfg = cfg
+        self._damping = robot.joint_damping.copy()
+        self._frictionloss = robot.joint_frictionloss.copy()
+        self.qp = ForceQP(cfg.qp_config())
+        self.networks = dict(networks or {})
+        self.mem = BalanceMemory()
+        self._JiRt = np.eye(3)
+        self._Q_R = {
+            n: lqr_weights(n, np.array(cfg.q_diag if n == 2 else cfg.q_diag_four), cfg.r_weight) for n in (2, 3, 4)
+        }
+
+    # ---- forces ---------------------------------------------------------------------------
+    def _reference_forces(
+        self, plan: PhasePlan, body: BodyEstimate, p_contact: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Reference forces (4, 3) [N] of every loaded foot, and the mask of ramping feet (step 3).
+
+        Support feet (the QP's) and ramping feet (not in the QP: their force is imposed) share
+        m g by λ·f_ref(all loaded feet) + (1 − λ)·f_ref(support feet only) with λ the ramping
+        feet's load; a ramping foot gets λ times its all-feet share.
+        """
+        support = plan.support
+        ramp = ~support & (plan.load > 0.0)
+        f = np.zeros((N_LEGS, 3))
+        if not ramp.any():
+            f[support] = reference_forces(body.mass_kg, body.p_com_world, p_contact[support])
+            return f, ramp
+        loaded = support | ramp
+        lam = float(plan.load[ramp].max())
+        f[support] = reference_forces(body.mass_kg, body.p_com_world, p_contact[support])
+        f_all = np.zeros((N_LEGS, 3))
+        try:
+            f_all[loaded] = reference_forces(body.mass_kg, body.p_com_world, p_contact[loaded])
+        except VblError:
+            # CoM just outside the loaded feet's polygon (a landed foot beside the diagonal):
+            # equal shares for the ramping feet, the rest on the support by the lever rule.
+            share = body.mass_kg * GRAVITY / int(loaded.sum())
+            f_all[ramp, 2] = share
+            f_all[support] = f[support] * (1.0 - share * int(ramp.sum()) / (body.mass_kg * GRAVITY))
+        f = lam * f_all + (1.0 - lam) * f
+        f[ramp] = f_all[ramp] * plan.load[ramp, None]
+        return f, ramp
+
+    def _riccati_due(self, support: np.ndarray) -> bool:
+        mem = self.mem
+        key = tuple(bool(x) for x in support)
+        return mem.P is None or key != mem.P_support or mem.ticks_since_riccati >= self.cfg.riccati_every
+
+    def _solve_riccati(self, A: np.ndarray, B: np.ndarray, support: np.ndarray) -> str:
+        """Re-solve P; on failure keep the previous P and return the error text."""
+        mem = self.mem
+        Q, R = self._Q_R[int(support.sum())]
+        mem.ticks_since_riccati = 0
+        try:
+            mem.P = riccati(A, B, Q, R)
+        except VblError as exc:
+            return str(exc)
+        mem.P_support = tuple(bool(x) for x in support)
+        return ""
+
+    def tick(
+        self,
+        plan: PhasePlan,
+        ms: ModelState,
+        body: BodyEstimate,
+        q: np.ndarray,
+        dq: np.ndarray,
+    ) -> tuple[JointCommand, BalanceOutput]:
+        """One force-controlled tick (FOUR_LEG or TWO_LEG plan). q, dq (12,) measured [rad, rad/s]."""
+        cfg, mem = self.cfg, self.mem
+        if mem.z_d is None or mem.yaw_d is None:
+            mem.z_d = float(body.p_com_world[2])
+            mem.yaw_d = yaw_of(body.R_world_base)
+        support = np.asarray(plan.support, dtype=bool)
+        p_contact = ms.p_contact_world
+        ref = build_reference(plan, p_contact, mem.z_d, mem.yaw_d)
+        x = RigidBodyState(body.p_com_world, body.v_com_world, body.R_world_base, body.w_base)
+        e = error_state(x, ref)
+
+        failure = ""
+        riccati_solved = False
+        qp_res: QPResult | None = None
+        source = "qp"
+        f_world: np.ndarray | None = None
+        delta_f = np.zeros((N_LEGS, 3))
+        try:
+            f_ref4, ramp = self._reference_forces(plan, body, p_contact)
+            loaded = support | ramp
+            # A from every loaded foot's force (the imposed ramp forces move with the CoM error
+            # too); B only for the support feet, the QP's variables. A is only needed for a
+            # Riccati solve; B every tick, from J⁻¹R_dᵀ cached with P (the inertia changes slowly).
+            r = p_contact[loaded] - body.p_com_world
+            if self._riccati_due(support):
+                A, B_all = vbl_matrices(body.mass_kg, body.I_com_world, ref.R_world_base, r, f_ref4[loaded])
+                B = B_all[:, np.repeat(support[loaded], 3)]
+                ric_fail = self._solve_riccati(A, B, support)
+                riccati_solved = not ric_fail
+                if ric_fail and mem.P is None:
+                    failure = ric_fail
+                self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
+            else:
+                B = input_matrix(body.mass_kg, self._JiRt, p_contact[support] - body.p_com_world)
+            mem.ticks_since_riccati += 1
+            f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
+            if mem.P is not None:
+                net = self.networks.get(plan.pair) if plan.pair is not None else None
+                if net is not None and int(support.sum()) == 2 and not ramp.any():
+                    du = np.asarray(net(e), dtype=float).reshape(2, 3)
+                    f_try = np.zeros((N_LEGS, 3))
+                    f_try[support] = f_ref + du
+                    f_world = guard_forces(
+                        f_try, support, cfg.mu, np.full(N_LEGS, cfg.f_min), np.full(N_LEGS, cfg.f_max)
+                    )
+                    f_base = np.zeros((N_LEGS, 3))
+                    f_base[support] = f_ref
+                    delta_f = f_world - f_base
+                    source = "nn"
+                else:
+                    qp_res = self.qp.solve(e, mem.P, B, f_ref, support, mem.delta_f_prev)
+                    if qp_res.ok:
+                        f_world, delta_f = qp_res.f_world, qp_res.delta_f
+                    else:
+                        failure = f"force QP: {qp_res.status}"
+                if f_world is not None and ramp.any():
+                    f_world = f_world.copy()
+                    f_world[ramp] = f_ref4[ramp]
+        except VblError as exc:
+            failure = str(exc)
+        if f_world is None:
+            source = "previous"
+            f_world = np.where((support | (plan.load > 0.0))[:, None], mem.f_prev, 0.0)
+            delta_f = np.zeros((N_LEGS, 3))
+            mem.fail_count += 1
+        else:
+            mem.fail_count = 0
+            mem.f_prev = f_world.copy()
+            mem.delta_f_prev = delta_f.copy()
+        failed = mem.fail_count >= cfg.qp_fail_limit
+        jc = self._joint_command(plan, ms, f_world, q, dq)
+        out = BalanceOutput(
+            ref=ref,
+            e=e,
+            delta_f=delta_f,
+            f_world=f_world,
+            qp=qp_res,
+            source=source,
+            riccati_solved=riccati_solved,
+            failure=failure,
+            failed=failed,
+            support=support,
+        )
+        return jc, out
+
+    def _integral_bias(self, support: np.ndarray, e: np.ndarray, f_ref: np.ndarray) -> np.ndarray:
+        """Integral action on the CoM position error on four feet (n, 3) [N], shared like f_ref.
+
+        The feet's rolling friction (and the joints' stiction) resist CoM motion on four feet like
+        a dead band of several N: without it the CoM stops 4-6 mm short of the support line and
+        the lift-off starts with that error. On two feet the bias decays (``int_decay_s``).
+        """
+        cfg, mem = self.cfg, self.mem
+        if int(support.sum()) == N_LEGS:
+            mem.f_int = np.clip(
+                mem.f_int - np.asarray(cfg.ki_com) * e[E_P] * CONTROL_DT, -cfg.f_int_max_n, cfg.f_int_max_n
+            )
+        else:
+            mem.f_int = mem.f_int * math.exp(-CONTROL_DT / cfg.int_decay_s)
+        fz = f_ref[:, 2]
+        return np.outer(fz / max(float(fz.sum()), 1e-9), mem.f_int)
+
+    # ---- legs -----------------------------------------------------------------------------
+    def _joint_command(
+        self, plan: PhasePlan, ms: ModelState, f_world: np.ndarray, q: np.ndarray, dq: np.ndarray
+    ) -> JointCommand:
+        cfg = self.cfg
+        tau = stance_torques(ms, f_world) + ms.tau_bias
+        p_des = np.array(q, dtype=float)
+        v_des = np.zeros(N_MOTORS)
+        kp = np.zeros(N_MOTORS)
+        kd = np.full(N_MOTORS, cfg.stance_kd)
+        # Feed-forward of the model's own joint friction (stance legs; swing legs are tracked by PD).
+        ff = cfg.damping_comp * self._damping * dq + cfg.friction_comp * self._frictionloss * np.tanh(
+            dq / cfg.friction_vel_rad_s
+        )
+        loaded = plan.support | (plan.load > 0.0)
+        stance_rows = np.repeat(loaded, 3)
+        tau = tau + np.where(stance_rows, ff, 0.0)
+        for sw in plan.swing:
+            rows = slice(3 * sw.leg, 3 * sw.leg + 3)
+            q_leg = q[rows]
+            try:
+                q_t = leg_ik(sw.leg, sw.p_base, q_guess=q_leg)
+                J = ms.J_feet_base[sw.leg]
+                v_t = np.linalg.solve(J, sw.v_base)
+            except (KinematicsError, np.linalg.LinAlgError):
+                q_t, v_t = q_leg.copy(), np.zeros(3)
+            p_des[rows] = q_t
+            v_des[rows] = v_t
+            kp[rows] = cfg.swing_kp
+            kd[rows] = cfg.swing_kd
+            tau[rows] = ms.tau_bias[rows]
+        return JointCommand(p_des=p_des, v_des=v_des, kp=kp, kd=kd, t_ff=tau)
+
+
+
+__all__ = [
+    "BalanceConfig",
+    "BalanceController",
+    "BalanceError",
+    "BalanceMemory",
+    "BalanceOutput",
+    "BodyEstimate",
+    "DuPolicy",
+    "build_reference",
+    "guard_forces",
+    "inertia_map",
+    "input_matrix",
+    "yaw_of",
+]
