@@ -339,6 +339,103 @@ def replay(
         typer.echo(f"  max |difference| {f:6s} {v:.6g}")
 
 
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parents[1] / "controller" / "models"
+
+
+@app.command()
+def train(
+    logs: Annotated[list[Path], typer.Argument(help="Collect logs (run.mcap from `ultraslow collect`), any number.")],
+    pair: Annotated[str, typer.Option("--pair", help="Support diagonal: lfrh (FL+RR) or rflh (FR+RL).")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for <pair>.npz, <pair>_train_log.json, the plot.")] = Path(
+        "models"
+    ),
+    config: Annotated[
+        Path | None, typer.Option("--config", help="Training config YAML (TrainConfig fields; default: Table IV).")
+    ] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override a training config field: key=value (YAML). Repeatable.")
+    ] = None,
+    json_: JsonOpt = False,
+) -> None:
+    """MSE pre-training, ADMM with the LMI constraints, and the final certificate of one pair's network."""
+    from go2.constants import PAIRS
+
+    _check_choice("--pair", pair, tuple(PAIRS))
+    import yaml
+
+    from trainer.config import TrainConfig
+    from trainer.network import TrainError
+    from trainer.pipeline import train as do_train
+
+    try:
+        raw: dict[str, Any] = {}
+        if config is not None:
+            raw = TrainConfig.from_yaml(config).to_dict()
+        for item in set_ or ():
+            if "=" not in item:
+                _fail(f"--set: {item!r} is not key=value")
+            k, v = item.split("=", 1)
+            raw[k.strip()] = yaml.safe_load(v)
+        cfg = TrainConfig.from_dict(raw)
+        res = do_train(logs, pair, out, cfg, progress=not json_)
+    except TrainError as exc:
+        _fail(str(exc))
+    summary = res.summary()
+    typer.echo(json.dumps(summary, indent=2))  # the summary is small and readable as it is
+
+
+@app.command()
+def certify(
+    model: Annotated[Path | None, typer.Argument(help="A model file (.npz); default: each shipped network.")] = None,
+    n_verify: Annotated[int, typer.Option("--n-verify", help="Sampled states for the numeric verification.")] = 4000,
+    json_: JsonOpt = False,
+) -> None:
+    """Re-derive the Lyapunov/LMI certificate from the weights alone; verify it numerically."""
+    from controller.nn_policy import ModelError
+    from trainer.network import TrainError
+    from trainer.pipeline import certify as do_certify
+
+    if n_verify < 100:
+        _fail(f"--n-verify: {n_verify} is too small; allowed: >= 100")
+    paths = [model] if model is not None else sorted(SHIPPED_MODELS_DIR.glob("*.npz"))
+    if not paths:
+        _fail(f"no MODEL given and no shipped networks in {SHIPPED_MODELS_DIR}")
+    results = {}
+    for p in paths:
+        try:
+            results[str(p)] = do_certify(p, n_verify=n_verify)
+        except (ModelError, TrainError) as exc:
+            _fail(str(exc))
+    if json_:
+        typer.echo(json.dumps(results if model is None else results[str(model)], indent=2))
+        return
+    for p, r in results.items():
+        typer.echo(f"{p}:")
+        for k in (
+            "pair",
+            "feasible",
+            "reason",
+            "status",
+            "solver",
+            "lmi_min_eig",
+            "verified",
+            "verify_fraction",
+            "logdet_P",
+        ):
+            if k in r:
+                typer.echo(f"  {k:16s} {r[k]}")
+        if "semi_axes" in r:
+            typer.echo(f"  {'semi_axes':16s} {r['semi_axes']}")
+        if "teacher_lqr" in r:
+            typer.echo(f"  {'teacher logdet_P':16s} {r['teacher_lqr'].get('logdet_P')}")
+        if "comparison" in r:
+            typer.echo(f"  {'comparison':16s} {r['comparison']}")
+        if "force_bound" in r:
+            typer.echo(f"  {'force_bound':16s} {r['force_bound']}")
+    if any(not r.get("feasible") for r in results.values()):
+        raise typer.Exit(1)
+
+
 def main() -> None:  # pragma: no cover
     app()
 
