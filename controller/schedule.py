@@ -103,13 +103,14 @@ class ScheduleConfig:
     lower_extra_m: the lowering target goes at most this far below the lift-off point (so the
     foot really meets the ground); touchdown_approach_m, touchdown_speed_m_s: the lowering
     reaches this height above the lift-off point at lower_s, arriving at this speed, and goes
-    on down at it until touchdown (a gentle landing); touchdown_force_n: measured foot force [N] that counts as a
-    touchdown; touchdown_load: load factor of a foot that has landed while its partner is
-    still lowering (its force is imposed, not held by a position loop, so it never carries
-    the body before the two-leg phase ends), where the reload ramp starts; touchdown_after: fraction of lower_s before which a force on a lowering foot is
-    not taken as touchdown; touchdown_timeout_s: time after lower_s without
-    touchdown that makes a FAULT; payload_wait_s: part of each settle skipped before the foot
-    forces are sampled for the payload estimate.
+    on down at it until touchdown (a gentle landing); touchdown_force_n: measured foot force
+    [N] that counts as a touchdown; touchdown_load: load factor of a foot that has landed
+    while its partner is still lowering (its force is imposed, not held by a position loop,
+    so it never carries the body before the two-leg phase ends), where the reload ramp
+    starts; touchdown_after: fraction of lower_s before which a force on a lowering foot is
+    not taken as touchdown; touchdown_timeout_s: time after lower_s without touchdown that
+    makes a FAULT; payload_wait_s: part of each settle skipped before the foot forces are
+    sampled for the payload estimate.
     """
 
     pairs: tuple[str, ...] = ("rflh", "lfrh")
@@ -125,7 +126,7 @@ class ScheduleConfig:
     lower_extra_m: float = 0.02
     touchdown_approach_m: float = 0.01
     touchdown_speed_m_s: float = 0.02
-    touchdown_force_n: float = 10.0
+    touchdown_force_n: float = 5.0
     touchdown_load: float = 0.05
     touchdown_after: float = 0.5
     touchdown_timeout_s: float = 2.0

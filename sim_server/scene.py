@@ -217,6 +217,8 @@ def build_scene(spec: SceneSpec) -> tuple[mujoco.MjModel, SceneHandles]:
         base = ms.body("base")
         pay = base.add_body(name="payload", pos=tuple(float(v) for v in spec.payload_pos_m))
         pay.explicitinertial = 1
+        pay.ipos = (0.0, 0.0, 0.0)  # the mass sits at the body origin (MjSpec otherwise repeats pos here)
+        pay.iquat = (1.0, 0.0, 0.0, 0.0)
         pay.mass = spec.payload_kg
         i_sphere = 0.4 * spec.payload_kg * PAYLOAD_RADIUS**2
         pay.inertia = (i_sphere, i_sphere, i_sphere)

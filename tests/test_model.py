@@ -281,6 +281,11 @@ def test_payload_changes_mass_only_in_the_scene():
     assert model0.body_subtreemass[1] == pytest.approx(TOTAL_MASS_FACTS, abs=1e-3)
     assert model1.body_subtreemass[base] == pytest.approx(TOTAL_MASS_FACTS + 1.5, abs=1e-3)
     np.testing.assert_allclose(model1.body_pos[handles.payload_body], [0.05, 0.0, 0.08])
+    # The payload's mass sits exactly at payload_pos_m in the base frame (not offset twice).
+    data1 = mujoco.MjData(model1)
+    mujoco.mj_forward(model1, data1)
+    p_rel = data1.xmat[base].reshape(3, 3).T @ (data1.xipos[handles.payload_body] - data1.xpos[base])
+    np.testing.assert_allclose(p_rel, [0.05, 0.0, 0.08], atol=1e-12)
     assert model1.nv == model0.nv  # welded: no extra degrees of freedom
     g = model1.geom("payload_vis").id
     assert model1.geom_contype[g] == 0 and model1.geom_conaffinity[g] == 0
