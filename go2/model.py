@@ -56,7 +56,11 @@ class ModelError(ValueError):
 JOINT_DAMPING = 2.0  # [N·m·s/rad]
 JOINT_ARMATURE = 0.01  # [kg·m²]
 JOINT_FRICTIONLOSS = 0.2  # [N·m]
-FOOT_FRICTION = (0.8, 0.02, 0.01)  # sliding, torsional, rolling
+# sliding, torsional [m], rolling [m]. Menagerie uses rolling 0.01 m; for a 22 mm sphere that resists
+# rolling like a 34 N horizontal force per 75 N of load: the point foot acts as a flat foot and two-leg
+# holds rock in stick-slip at ~2 Hz. Rubber on hard ground rolls with ~0.001 m, and the seed paper's
+# Gazebo/ODE has no rolling friction at all; we take 0.001 m (the one deviation from the facts file).
+FOOT_FRICTION = (0.8, 0.02, 0.001)
 FOOT_CONDIM = 6
 IMPRATIO = 100.0
 
