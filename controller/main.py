@@ -30,12 +30,17 @@ from .core import Controller, ControllerConfig
 class ControllerOptions:
     scenario: Scenario
     policy: str = "stand"
+    models_dir: Path | None = None  # nn: <models_dir>/<pair>.npz; default: the shipped networks
     link: LinkConfig = field(default_factory=LinkConfig)
     duration_s: float | None = None  # stop after this much simulated time (from the state ticks)
     out_dir: Path | None = None  # run.mcap and controller_summary.json go here
     connect_timeout_s: float = 60.0  # [s wall] wait for the first state
     idle_exit_s: float = 2.0  # [s wall] exit when states stop coming after they came
     faults_on_receive: bool = True  # apply the scenario's faults to received states
+
+
+#: The certified networks shipped with the package (one per pair: lfrh.npz, rflh.npz).
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parent / "models"
 
 
 class _Stop:
@@ -53,7 +58,10 @@ def _arr(a: np.ndarray) -> list[float]:
 def run_controller(opts: ControllerOptions) -> dict:
     """Run until the duration, a signal, or the state stream stops. Returns the summary."""
     sc = opts.scenario
-    ctrl = Controller(ControllerConfig.for_scenario(sc, opts.policy))
+    models_dir = opts.models_dir
+    if models_dir is None and opts.policy == "nn":
+        models_dir = SHIPPED_MODELS_DIR
+    ctrl = Controller(ControllerConfig.for_scenario(sc, opts.policy, models_dir=models_dir))
     rx = wire.Receiver("state")
     stop = _Stop()
     old_int = signal.signal(signal.SIGINT, stop)
@@ -114,9 +122,7 @@ def run_controller(opts: ControllerOptions) -> dict:
                 log.write("/footholds", msg.tick * TICK_UNIT_S, {"raw": footholds.decode()})
                 last_footholds = footholds
             seq += 1
-            cmd = wire.Command(
-                seq=seq, ack=msg.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff
-            )
+            cmd = wire.Command(seq=seq, ack=msg.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
             cmd_payload = wire.encode_command(cmd)
             link.send_command(cmd_payload)
             t_sent = time.perf_counter()

@@ -213,26 +213,34 @@ def controller(
         float, typer.Option("--connect-timeout", help="Wall time to wait for the first state [s].")
     ] = 60.0,
     out: Annotated[Path | None, typer.Option("--out", help="Folder for run.mcap and controller_summary.json.")] = None,
+    models: Annotated[
+        Path | None,
+        typer.Option("--models", help="Folder with lfrh.npz and rflh.npz for --policy nn; default: the shipped ones."),
+    ] = None,
     json_: JsonOpt = False,
 ) -> None:
     """Run the controller process alone; it talks to the simulator only through the interface."""
-    from controller.core import POLICIES
+    from controller.core import POLICIES, ControllerError
 
     _check_choice("--policy", policy, POLICIES)
     sc = _load_scenario(scenario, set_, seed)
     link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "controller", zenoh_mode)
     from controller.main import ControllerOptions, run_controller
 
-    summary = run_controller(
-        ControllerOptions(
-            scenario=sc,
-            policy=policy,
-            link=link,
-            duration_s=duration,
-            out_dir=out,
-            connect_timeout_s=connect_timeout,
+    try:
+        summary = run_controller(
+            ControllerOptions(
+                scenario=sc,
+                policy=policy,
+                link=link,
+                duration_s=duration,
+                out_dir=out,
+                connect_timeout_s=connect_timeout,
+                models_dir=models,
+            )
         )
-    )
+    except ControllerError as exc:
+        _fail(str(exc))
     typer.echo(
         json.dumps(summary)
         if json_
@@ -308,6 +316,23 @@ def report(
 
 
 @app.command()
+def bench(
+    quick: Annotated[bool, typer.Option("--quick", help="Short version (under a minute) for CI.")] = False,
+    json_: JsonOpt = False,
+) -> None:
+    """Performance figures and ratios, measured side by side in one run (see README, Performance)."""
+    from tools.bench import BenchConfig, run_bench
+
+    res = run_bench(BenchConfig(quick=quick), echo=None if json_ else lambda m: typer.echo(m, err=True))
+    if json_:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    for k, v in res.items():
+        if not k.startswith("_"):
+            typer.echo(f"{k:34s} {v}")
+
+
+@app.command()
 def replay(
     log: Annotated[Path, typer.Argument(help="A controller log (run.mcap) written by `ultraslow run`.")],
     policy: Annotated[
@@ -337,9 +362,6 @@ def replay(
     )
     for f, v in d["max_abs_diff"].items():
         typer.echo(f"  max |difference| {f:6s} {v:.6g}")
-
-
-SHIPPED_MODELS_DIR = Path(__file__).resolve().parents[1] / "controller" / "models"
 
 
 @app.command()
@@ -397,6 +419,8 @@ def certify(
 
     if n_verify < 100:
         _fail(f"--n-verify: {n_verify} is too small; allowed: >= 100")
+    from controller.main import SHIPPED_MODELS_DIR
+
     paths = [model] if model is not None else sorted(SHIPPED_MODELS_DIR.glob("*.npz"))
     if not paths:
         _fail(f"no MODEL given and no shipped networks in {SHIPPED_MODELS_DIR}")
