@@ -96,10 +96,13 @@ def reference_forces(
         s = float(-r_xy[0] @ d) / dd  # CoM projection: 0 at foot 0, 1 at foot 1
         fz = np.array([(1.0 - s) * weight, s * weight])
     else:
+        # Minimum-norm solution of M f = (m g, 0, 0): f = Mᵀ (M Mᵀ)⁻¹ b, a 3×3 solve (runs every tick).
         M = np.vstack([np.ones(n), r_xy[:, 0], r_xy[:, 1]])
-        if np.linalg.matrix_rank(M, tol=1e-9) < 3:
+        G = M @ M.T
+        # Collinear feet make G singular; compare its determinant with its scale (feet spread² ~ 0.01 m²).
+        if abs(float(np.linalg.det(G))) <= 1e-12 * max(float(np.trace(G)), 1.0) ** 3:
             raise VblError(f"p_feet_world: the {n} stance feet are collinear (needs a support polygon)")
-        fz = np.linalg.lstsq(M, np.array([weight, 0.0, 0.0]), rcond=None)[0]
+        fz = M.T @ np.linalg.solve(G, np.array([weight, 0.0, 0.0]))
     tol = 1e-9 * weight
     if np.any(fz < -tol):
         raise VblError(
