@@ -28,6 +28,11 @@ Per tick (DESIGN.md "The mathematics" and the feasibility findings):
    with kp = 0 and a small kd. Swing legs: joint PD on the IK of the plan's foot target, the
    IK of its velocity as v_des, the legs' bias torques as ``t_ff``.
 
+Held model (data collection, :mod:`controller.collect`): ``tick(..., held=LtiModel)`` skips
+steps 3-4 and uses the caller's two-foot model instead: u_d, B and P held constant over a
+segment (the paper's LTI assumption), the CoM height reference from the model; the xy
+reference still comes from the plan (re-projected onto the current feet), no integral term.
+
 Failures are explicit. A QP that does not say "solved", or a reference-force or model error,
 keeps the previous tick's forces (restricted to the current support) for that tick and counts
 one failure; ``qp_fail_limit`` consecutive failures are reported in :class:`BalanceOutput`
@@ -205,6 +210,22 @@ class BalanceOutput:
     support: np.ndarray
 
 
+@dataclass(frozen=True)
+class LtiModel:
+    """A two-foot VBL model held constant by the caller (data collection, module docstring).
+
+    support: the two support feet (4,) bool; z_d: CoM reference height [m]; u_d: reference
+    forces of the support feet (2, 3) [N, world], interface order; B (12, 6) and P (12, 12):
+    the model's input matrix and Riccati solution.
+    """
+
+    support: np.ndarray
+    z_d: float
+    u_d: np.ndarray
+    B: np.ndarray
+    P: np.ndarray
+
+
 def yaw_of(R: np.ndarray) -> float:
     """Yaw [rad] of a rotation (heading of the body x axis in the world xy plane)."""
     return math.atan2(float(R[1, 0]), float(R[0, 0]))
@@ -341,15 +362,17 @@ class BalanceController:
         body: BodyEstimate,
         q: np.ndarray,
         dq: np.ndarray,
+        held: LtiModel | None = None,
     ) -> tuple[JointCommand, BalanceOutput]:
-        """One force-controlled tick (FOUR_LEG or TWO_LEG plan). q, dq (12,) measured [rad, rad/s]."""
+        """One force-controlled tick (FOUR_LEG or TWO_LEG plan). q, dq (12,) measured [rad, rad/s];
+        held: a two-foot model to use instead of this tick's (module docstring)."""
         cfg, mem = self.cfg, self.mem
         if mem.z_d is None or mem.yaw_d is None:
             mem.z_d = float(body.p_com_world[2])
             mem.yaw_d = yaw_of(body.R_world_base)
         support = np.asarray(plan.support, dtype=bool)
         p_contact = ms.p_contact_world
-        ref = build_reference(plan, p_contact, mem.z_d, mem.yaw_d)
+        ref = build_reference(plan, p_contact, mem.z_d if held is None else held.z_d, mem.yaw_d)
         x = RigidBodyState(body.p_com_world, body.v_com_world, body.R_world_base, body.w_base)
         e = error_state(x, ref)
 
@@ -360,46 +383,49 @@ class BalanceController:
         f_world: np.ndarray | None = None
         delta_f = np.zeros((N_LEGS, 3))
         try:
-            f_ref4, ramp = self._reference_forces(plan, body, p_contact)
-            loaded = support | ramp
-            # A from every loaded foot's force (the imposed ramp forces move with the CoM error
-            # too); B only for the support feet, the QP's variables. A is only needed for a
-            # Riccati solve; B every tick, from J⁻¹R_dᵀ cached with P (the inertia changes slowly).
-            r = p_contact[loaded] - body.p_com_world
-            if self._riccati_due(support):
-                A, B_all = vbl_matrices(body.mass_kg, body.I_com_world, ref.R_world_base, r, f_ref4[loaded])
-                B = B_all[:, np.repeat(support[loaded], 3)]
-                ric_fail = self._solve_riccati(A, B, support)
-                riccati_solved = not ric_fail
-                if ric_fail and mem.P is None:
-                    failure = ric_fail
-                self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
+            if held is not None:
+                f_world, delta_f, qp_res, failure = self._held_forces(e, support, held)
             else:
-                B = input_matrix(body.mass_kg, self._JiRt, p_contact[support] - body.p_com_world)
-            mem.ticks_since_riccati += 1
-            f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
-            if mem.P is not None:
-                net = self.networks.get(plan.pair) if plan.pair is not None else None
-                if net is not None and int(support.sum()) == 2 and not ramp.any():
-                    du = np.asarray(net(e), dtype=float).reshape(2, 3)
-                    f_try = np.zeros((N_LEGS, 3))
-                    f_try[support] = f_ref + du
-                    f_world = guard_forces(
-                        f_try, support, cfg.mu, np.full(N_LEGS, cfg.f_min), np.full(N_LEGS, cfg.f_max)
-                    )
-                    f_base = np.zeros((N_LEGS, 3))
-                    f_base[support] = f_ref
-                    delta_f = f_world - f_base
-                    source = "nn"
+                f_ref4, ramp = self._reference_forces(plan, body, p_contact)
+                loaded = support | ramp
+                # A from every loaded foot's force (the imposed ramp forces move with the CoM error
+                # too); B only for the support feet, the QP's variables. A is only needed for a
+                # Riccati solve; B every tick, from J⁻¹R_dᵀ cached with P (the inertia changes slowly).
+                r = p_contact[loaded] - body.p_com_world
+                if self._riccati_due(support):
+                    A, B_all = vbl_matrices(body.mass_kg, body.I_com_world, ref.R_world_base, r, f_ref4[loaded])
+                    B = B_all[:, np.repeat(support[loaded], 3)]
+                    ric_fail = self._solve_riccati(A, B, support)
+                    riccati_solved = not ric_fail
+                    if ric_fail and mem.P is None:
+                        failure = ric_fail
+                    self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
                 else:
-                    qp_res = self.qp.solve(e, mem.P, B, f_ref, support, mem.delta_f_prev)
-                    if qp_res.ok:
-                        f_world, delta_f = qp_res.f_world, qp_res.delta_f
+                    B = input_matrix(body.mass_kg, self._JiRt, p_contact[support] - body.p_com_world)
+                mem.ticks_since_riccati += 1
+                f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
+                if mem.P is not None:
+                    net = self.networks.get(plan.pair) if plan.pair is not None else None
+                    if net is not None and int(support.sum()) == 2 and not ramp.any():
+                        du = np.asarray(net(e), dtype=float).reshape(2, 3)
+                        f_try = np.zeros((N_LEGS, 3))
+                        f_try[support] = f_ref + du
+                        f_world = guard_forces(
+                            f_try, support, cfg.mu, np.full(N_LEGS, cfg.f_min), np.full(N_LEGS, cfg.f_max)
+                        )
+                        f_base = np.zeros((N_LEGS, 3))
+                        f_base[support] = f_ref
+                        delta_f = f_world - f_base
+                        source = "nn"
                     else:
-                        failure = f"force QP: {qp_res.status}"
-                if f_world is not None and ramp.any():
-                    f_world = f_world.copy()
-                    f_world[ramp] = f_ref4[ramp]
+                        qp_res = self.qp.solve(e, mem.P, B, f_ref, support, mem.delta_f_prev)
+                        if qp_res.ok:
+                            f_world, delta_f = qp_res.f_world, qp_res.delta_f
+                        else:
+                            failure = f"force QP: {qp_res.status}"
+                    if f_world is not None and ramp.any():
+                        f_world = f_world.copy()
+                        f_world[ramp] = f_ref4[ramp]
         except VblError as exc:
             failure = str(exc)
         if f_world is None:
@@ -426,6 +452,21 @@ class BalanceController:
             support=support,
         )
         return jc, out
+
+    def _held_forces(
+        self, e: np.ndarray, support: np.ndarray, held: LtiModel
+    ) -> tuple[np.ndarray | None, np.ndarray, QPResult | None, str]:
+        """Forces of a held-model tick: (f_world or None, delta_f, QP result, failure text)."""
+        cfg, mem = self.cfg, self.mem
+        if not np.array_equal(np.asarray(held.support, dtype=bool), support):
+            got = [bool(x) for x in held.support]
+            raise VblError(f"held.support: {got} is not allowed (needs the plan's {[bool(x) for x in support]})")
+        mem.f_int = mem.f_int * math.exp(-CONTROL_DT / cfg.int_decay_s)
+        mem.ticks_since_riccati = cfg.riccati_every  # the next own-model tick re-solves P
+        qp_res = self.qp.solve(e, held.P, held.B, held.u_d, support, mem.delta_f_prev)
+        if not qp_res.ok:
+            return None, np.zeros((N_LEGS, 3)), qp_res, f"force QP: {qp_res.status}"
+        return qp_res.f_world, qp_res.delta_f, qp_res, ""
 
     def _integral_bias(self, support: np.ndarray, e: np.ndarray, f_ref: np.ndarray) -> np.ndarray:
         """Integral action on the CoM position error on four feet (n, 3) [N], shared like f_ref.
@@ -487,6 +528,7 @@ __all__ = [
     "BalanceOutput",
     "BodyEstimate",
     "DuPolicy",
+    "LtiModel",
     "build_reference",
     "guard_forces",
     "inertia_map",

@@ -11,6 +11,13 @@ The policy chosen on the command line decides which modes are used:
 * ``nn`` is the same, with the two-leg δu of each pair from its network
   (:mod:`controller.nn_policy`); it needs one trained model per pair (``nn_models``).
 
+Where the scenario's terrain is ``pegs`` (``ControllerConfig.gait`` set by ``for_scenario``), the
+balance policies walk: the gait sequencer (:mod:`controller.gait`) takes the schedule's place,
+fed each tick with the latest ``go2/terrain/footholds`` message (the ``footholds`` argument of
+:meth:`Controller.step`); the estimator's leg odometry then accounts for the feet's rolling
+(:class:`controller.gait.RollingFeet`), and after each step's touchdown the base height estimate
+is corrected from the known foothold heights. Other scenarios keep the balance schedule.
+
 Payload: each four-leg settle's measured foot forces give the mass and CoM offset
 (:func:`controller.payload.estimate`, adopted when the settle ends, before the next shift is
 anchored); during a two-leg hold :func:`controller.payload.adapt_on_line` refines the offset
@@ -23,7 +30,10 @@ beyond ``fall_tilt_rad`` or base below ``fall_height_m``) switches to DAMP and s
 Log topics of the balance policies (``info`` of :meth:`Controller.step`, JSON-ready):
 ``/estimate``, ``/com_model``, ``/reference``, ``/e``, ``/du`` (δf of all four feet, 12, zero for
 swing feet), ``/u`` (f_world 4×3 flattened), ``/qp``, ``/mode``, and ``/payload`` when the
-payload estimate changes.
+payload estimate changes; with the gait also ``/gait/step`` (each planned step), ``/gait/wait``
+(why a step waits), ``/gait/touchdown`` (``{"t", "leg", "target": [x, y, z], "step",
+"foothold_id", "foot_est"}`` per landed foot, the target the foothold's top centre) and
+``/gait/correction`` (the base height correction).
 """
 
 from __future__ import annotations
@@ -34,8 +44,10 @@ from pathlib import Path
 
 import numpy as np
 
+from controller import gait as gaitseq
 from controller import schedule as sched
 from controller.balance import BalanceConfig, BalanceController, BalanceOutput, BodyEstimate, DuPolicy, yaw_of
+from controller.collect import CollectConfig, Collector
 from controller.payload import (
     PayloadAccumulator,
     PayloadConfig,
@@ -92,10 +104,14 @@ class ControllerConfig:
     nn_models: tuple[tuple[str, str], ...] = ()
     fall_tilt_rad: float = 0.8
     fall_height_m: float = 0.15
+    collect: CollectConfig | None = None  # teacher data collection (controller.collect)
+    gait: gaitseq.GaitConfig | None = None  # the diagonal gait over footholds (controller.gait)
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
             raise ControllerError(f"policy: {self.policy!r} is not allowed; allowed: {', '.join(POLICIES)}")
+        if self.collect is not None and self.policy != "vbl":
+            raise ControllerError(f"policy: {self.policy!r} is not allowed with collect; allowed: vbl (the teacher)")
         for item in self.nn_models:
             if len(item) != 2 or item[0] not in PAIRS:
                 raise ControllerError(
@@ -108,7 +124,19 @@ class ControllerConfig:
         models: tuple[tuple[str, str], ...] = ()
         if models_dir is not None:
             models = tuple((p, str(Path(models_dir) / f"{p}.npz")) for p in PAIRS)
-        return ControllerConfig(policy=policy, schedule=ScheduleConfig.from_gait(sc.gait), nn_models=models)
+        # The gait over footholds runs where the scenario's terrain is pegs; elsewhere the balance schedule.
+        gait = gaitseq.GaitConfig.for_scenario(sc) if sc.terrain.kind == "pegs" else None
+        return ControllerConfig(
+            policy=policy, schedule=ScheduleConfig.from_gait(sc.gait), nn_models=models, gait=gait
+        )
+
+    @staticmethod
+    def for_collect(sc: Scenario, collect: CollectConfig) -> ControllerConfig:
+        """The teacher's configuration of a collect run: the collect pair only, HOLD as long as
+        the collection (:mod:`controller.collect`)."""
+        return ControllerConfig(
+            policy="vbl", schedule=collect.schedule(ScheduleConfig.from_gait(sc.gait)), collect=collect
+        )
 
 
 @dataclass
@@ -120,7 +148,11 @@ class ControllerMemory:
     stand: StandMemory | None = None
     mode_log: list[tuple[float, str, str]] = field(default_factory=list)  # (t, mode, why)
     phase_log: list[tuple[float, str, str]] = field(default_factory=list)  # (t, phase, why)
-    schedule: ScheduleState | None = None
+    schedule: ScheduleState | gaitseq.GaitState | None = None
+    footholds: tuple[gaitseq.Peg, ...] = ()  # the latest footholds message, parsed (gait)
+    footholds_raw: bytes | None = None
+    footholds_errors: int = 0  # malformed footholds messages (the previous list is kept)
+    touchdown_queue: list[dict] = field(default_factory=list)  # /gait/touchdown records not yet logged
     fallback: StandMemory | None = None
     estimate: Estimate | None = None
     payload: PayloadEstimate | None = None
@@ -163,10 +195,14 @@ class Controller:
         self.robot: RobotModel | None = None
         self.estimator: LegKalmanEstimator | None = None
         self.teacher: BalanceController | None = None
+        self.collector = Collector(cfg.collect, cfg.balance) if cfg.collect is not None else None
         if cfg.policy in ("vbl", "nn"):
             networks = _load_networks(cfg) if cfg.policy == "nn" else None
             self.robot = RobotModel()
-            self.estimator = LegKalmanEstimator(cfg.estimator)
+            # Walking rolls the stance feet far enough to matter for odometry (controller.gait.RollingFeet).
+            rolling = cfg.gait is not None and cfg.gait.rolling_odometry
+            kin = gaitseq.RollingFeet(cfg.gait.foot_radius_m) if rolling else None  # type: ignore[union-attr]
+            self.estimator = LegKalmanEstimator(cfg.estimator, kinematics=kin)
             self.teacher = BalanceController(cfg.balance, self.robot, networks)
             self.mem.payload = PayloadEstimate(mass_kg=self.robot.mass_kg)
 
@@ -202,7 +238,7 @@ class Controller:
                 self.cfg.stand, self.mem.stand, self.mem.t
             )
         else:
-            jc = self._step_balance(st, info)
+            jc = self._step_balance(st, info, footholds)
         mode_info = {"mode": self.mem.mode.value, "policy": self.cfg.policy}
         if self.mem.schedule is not None:
             mode_info["phase"] = self.mem.schedule.phase.value
@@ -234,6 +270,59 @@ class Controller:
             foot_force_n=foot_force,
         )
 
+    # ---- sequencer: the balance schedule, or the gait over footholds (cfg.gait) -------------
+    def _seq_initial(self, t: float) -> ScheduleState | gaitseq.GaitState:
+        return gaitseq.initial_state(t) if self.cfg.gait is not None else sched.initial_state(t)
+
+    def _seq_advance(self, s, ev: ScheduleEvents):  # type: ignore[no-untyped-def]
+        if self.cfg.gait is not None:
+            return gaitseq.advance(self.cfg.gait, s, ev, self.mem.footholds)
+        return sched.advance(self.cfg.schedule, s, ev)
+
+    def _seq_plan(self, s, ev: ScheduleEvents) -> sched.PhasePlan:  # type: ignore[no-untyped-def]
+        if self.cfg.gait is not None:
+            return gaitseq.plan(self.cfg.gait, s, ev)
+        return sched.plan(self.cfg.schedule, s, ev)
+
+    def _seq_fault(self, s, t: float, why: str):  # type: ignore[no-untyped-def]
+        return gaitseq.fault(s, t, why) if self.cfg.gait is not None else sched.fault(s, t, why)
+
+    def _update_footholds(self, footholds: bytes | None) -> None:
+        """Parse a new footholds message (gait only); a malformed one is counted and the previous kept."""
+        mem = self.mem
+        if self.cfg.gait is None or footholds is None or footholds == mem.footholds_raw:
+            return
+        mem.footholds_raw = footholds
+        try:
+            mem.footholds = gaitseq.parse_footholds(footholds)
+        except gaitseq.GaitError:
+            mem.footholds_errors += 1
+
+    def _gait_events(self, s_old, s_new, info: dict[str, dict]) -> None:  # type: ignore[no-untyped-def]
+        """Gait logs (``/gait/step``, ``/gait/wait``, ``/gait/touchdown``) and, after a step's
+        touchdown, the base height correction from the known foothold heights (``/gait/correction``)."""
+        gcfg = self.cfg.gait
+        if gcfg is None:
+            return
+        t = self.mem.t
+        if s_new.step is not None and s_new.step is not s_old.step:
+            info["/gait/step"] = s_new.step.to_log(t)
+        if s_new.waiting and s_new.waiting != s_old.waiting:
+            info["/gait/wait"] = {"t": t, "step": s_new.steps_done + 1, "why": s_new.waiting}
+        # One message per topic and tick: a second foot landing on the same tick is logged on the next.
+        self.mem.touchdown_queue.extend(gaitseq.touchdowns(s_old, s_new))
+        if self.mem.touchdown_queue:
+            info["/gait/touchdown"] = {"t": t, **self.mem.touchdown_queue.pop(0)}
+        dz = gaitseq.height_correction(gcfg, s_old, s_new)
+        if dz != 0.0 and self.estimator is not None:
+            from dataclasses import replace as _replace  # noqa: PLC0415
+
+            es = self.estimator.state
+            x = es.x.copy()
+            x[[2, 8, 11, 14, 17]] += dz  # base z and the four feet's z (x = p, v, feet × 4)
+            self.estimator.state = _replace(es, x=x)
+            info["/gait/correction"] = {"t": t, "dz_m": round(dz, 6), "step": s_new.steps_done}
+
     def _finish_payload_window(self, ms: ModelState) -> None:
         mem = self.mem
         assert self.robot is not None
@@ -246,7 +335,7 @@ class Controller:
         mem.payload_acc = PayloadAccumulator()
         mem.payload_window = False
 
-    def _step_balance(self, st: wire.State, info: dict[str, dict]) -> JointCommand:
+    def _step_balance(self, st: wire.State, info: dict[str, dict], footholds: bytes | None = None) -> JointCommand:
         assert self.robot is not None and self.teacher is not None and self.mem.payload is not None
         cfg, mem = self.cfg, self.mem
         t = mem.t
@@ -270,21 +359,23 @@ class Controller:
 
         # Schedule (pure): finish the payload window before a settle ends so that the next
         # phase starts from the corrected CoM.
-        s_old = mem.schedule if mem.schedule is not None else sched.initial_state(t)
+        self._update_footholds(footholds)
+        s_old = mem.schedule if mem.schedule is not None else self._seq_initial(t)
         if mem.schedule is None:
             mem.phase_log.append((t, s_old.phase.value, s_old.why))
         ev = self._events(est, ms, p_com, st.foot_force)
-        s_new = sched.advance(cfg.schedule, s_old, ev)
+        s_new = self._seq_advance(s_old, ev)
         if mem.payload_window and s_new.phase != s_old.phase:
             self._finish_payload_window(ms)
             p_com = mem.payload.com_world(ms.p_com_world, yaw)
             info["/payload"] = dict(mem.payload_log[-1])
             ev = self._events(est, ms, p_com, st.foot_force)
-            s_new = sched.advance(cfg.schedule, s_old, ev)
-        plan = sched.plan(cfg.schedule, s_new, ev)
+            s_new = self._seq_advance(s_old, ev)
+        plan = self._seq_plan(s_new, ev)
         if s_new.phase != s_old.phase:
             mem.phase_log.append((t, s_new.phase.value, s_new.why))
         mem.schedule = s_new
+        self._gait_events(s_old, s_new, info)
         self._switch(plan.mode, s_new.why)
         if plan.payload_window:
             mem.payload_acc = accumulate(
@@ -325,11 +416,16 @@ class Controller:
             R_world_base=est.R_world_base,
             w_base=est.w_base,
         )
-        jc, out = self.teacher.tick(plan, ms, body, st.q, st.dq)
+        held = None
+        if self.collector is not None:  # collect mode: the segment's target and held model
+            plan, held = self.collector.before_tick(plan, ms, body, self.teacher.mem, info)
+        jc, out = self.teacher.tick(plan, ms, body, st.q, st.dq, held)
         self._log_balance(info, plan, out)
+        if self.collector is not None:
+            self.collector.after_tick(plan, out, info)
         if out.failed:
             why = f"force control failed {self.cfg.balance.qp_fail_limit} ticks in a row (last: {out.failure})"
-            mem.schedule = sched.fault(s_new, t, why)
+            mem.schedule = self._seq_fault(s_new, t, why)
             mem.phase_log.append((t, Phase.FAULT.value, why))
             self._switch(Mode.STAND, why)
         return jc

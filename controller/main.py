@@ -23,6 +23,7 @@ from go2.procinfo import peak_rss_mb
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import ControllerLink, FaultConfig, FaultyLink, LinkConfig
 
+from .collect import CollectConfig
 from .core import Controller, ControllerConfig
 
 
@@ -37,6 +38,7 @@ class ControllerOptions:
     connect_timeout_s: float = 60.0  # [s wall] wait for the first state
     idle_exit_s: float = 2.0  # [s wall] exit when states stop coming after they came
     faults_on_receive: bool = True  # apply the scenario's faults to received states
+    collect: CollectConfig | None = None  # teacher data collection (policy vbl): /dataset/* topics
 
 
 #: The certified networks shipped with the package (one per pair: lfrh.npz, rflh.npz).
@@ -61,17 +63,21 @@ def run_controller(opts: ControllerOptions) -> dict:
     models_dir = opts.models_dir
     if models_dir is None and opts.policy == "nn":
         models_dir = SHIPPED_MODELS_DIR
-    ctrl = Controller(ControllerConfig.for_scenario(sc, opts.policy, models_dir=models_dir))
+    if opts.collect is not None:
+        ctrl = Controller(ControllerConfig.for_collect(sc, opts.collect))
+    else:
+        ctrl = Controller(ControllerConfig.for_scenario(sc, opts.policy, models_dir=models_dir))
     rx = wire.Receiver("state")
     stop = _Stop()
     old_int = signal.signal(signal.SIGINT, stop)
     old_term = signal.signal(signal.SIGTERM, stop)
     log = None
     if opts.out_dir is not None:
-        log = McapLog(
-            Path(opts.out_dir) / "run.mcap",
-            metadata={"scenario": json.dumps(scenario_to_dict(sc)), "policy": opts.policy},
-        )
+        metadata = {"scenario": json.dumps(scenario_to_dict(sc)), "policy": opts.policy}
+        if opts.collect is not None:
+            metadata["collect_pair"] = opts.collect.pair
+            metadata["collect"] = json.dumps(opts.collect.to_dict())
+        log = McapLog(Path(opts.out_dir) / "run.mcap", metadata=metadata)
     link = ControllerLink(opts.link)
     f = sc.faults
     rx_link = (
@@ -192,6 +198,8 @@ def run_controller(opts: ControllerOptions) -> dict:
         "modes": ctrl.mode_history(),
         "peak_rss_mb": peak_rss_mb(),
     }
+    if ctrl.collector is not None:
+        summary["collect"] = ctrl.collector.summary()
     if opts.out_dir is not None:
         (Path(opts.out_dir) / "controller_summary.json").write_text(json.dumps(summary, indent=2))
     return summary

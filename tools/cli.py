@@ -217,6 +217,26 @@ def controller(
         Path | None,
         typer.Option("--models", help="Folder with lfrh.npz and rflh.npz for --policy nn; default: the shipped ones."),
     ] = None,
+    collect: Annotated[
+        str | None,
+        typer.Option(
+            "--collect",
+            help="Teacher data collection on this support pair (lfrh | rflh; needs --policy vbl): "
+            "logs /dataset/model and /dataset/sample. Targets seeded by the scenario seed.",
+        ),
+    ] = None,
+    collect_duration: Annotated[
+        float, typer.Option("--collect-duration", help="With --collect: two-leg samples to record [s].")
+    ] = 180.0,
+    collect_segment: Annotated[
+        float, typer.Option("--collect-segment", help="With --collect: time each CoM target is held [s].")
+    ] = 3.0,
+    collect_displacement: Annotated[
+        float, typer.Option("--collect-displacement", help="With --collect: largest CoM target offset [m].")
+    ] = 0.20,
+    collect_ramp: Annotated[
+        float, typer.Option("--collect-ramp", help="With --collect: 0 steps to each target, else its ramp time [s].")
+    ] = 0.0,
     json_: JsonOpt = False,
 ) -> None:
     """Run the controller process alone; it talks to the simulator only through the interface."""
@@ -224,6 +244,12 @@ def controller(
 
     _check_choice("--policy", policy, POLICIES)
     sc = _load_scenario(scenario, set_, seed)
+    collect_cfg = None
+    if collect is not None:
+        if policy != "vbl":
+            _fail(f"--policy: {policy!r} is not allowed with --collect; allowed: vbl (the teacher)")
+        collect_cfg = _collect_config(collect, collect_duration, collect_segment, collect_displacement,
+                                      collect_ramp, sc.seed)
     link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "controller", zenoh_mode)
     from controller.main import ControllerOptions, run_controller
 
@@ -237,6 +263,7 @@ def controller(
                 out_dir=out,
                 connect_timeout_s=connect_timeout,
                 models_dir=models,
+                collect=collect_cfg,
             )
         )
     except ControllerError as exc:
@@ -289,6 +316,122 @@ def run(
         from tools.report import format_summary
 
         typer.echo(format_summary(report))
+    raise typer.Exit(rc)
+
+
+def _collect_config(pair: str, duration: float, segment: float, displacement: float, ramp: float, seed: int) -> Any:
+    from controller.collect import CollectConfig, CollectError
+    from go2.constants import PAIRS
+
+    _check_choice("--pair", pair, tuple(PAIRS))
+    try:
+        return CollectConfig(
+            pair=pair, duration_s=duration, segment_s=segment, displacement_m=displacement, ramp_s=ramp, seed=seed
+        )
+    except CollectError as exc:
+        _fail(str(exc))
+
+
+@app.command()
+def collect(
+    pair: Annotated[str, typer.Option("--pair", help="Support diagonal: lfrh (FL+RR) or rflh (FR+RL).")],
+    duration: Annotated[
+        float, typer.Option("--duration", help="Seconds of two-leg samples [s] (500 per second: 180 s = 90,000).")
+    ] = 180.0,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Output folder; default runs/collect-<pair>-<time>.")
+    ] = None,
+    seed: SeedOpt = None,
+    clock: ClockOpt = "lockstep",
+    displacement: Annotated[
+        float, typer.Option("--displacement", help="Largest CoM target offset [m] (along the support line, height).")
+    ] = 0.20,
+    segment: Annotated[float, typer.Option("--segment", help="Time each CoM target is held [s].")] = 3.0,
+    ramp: Annotated[float, typer.Option("--ramp", help="0: step to each new target; else its ramp time [s].")] = 0.0,
+    set_: SetOpt = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Teacher (VBL-QP) run on one diagonal that records the imitation dataset into OUT/run.mcap."""
+    import dataclasses
+
+    _check_choice("--clock", clock, ("lockstep", "realtime"))
+    sc = _load_scenario("balance", set_, seed)
+    cc = _collect_config(pair, duration, segment, displacement, ramp, sc.seed)
+    if sc.terrain.kind != "flat":
+        _fail(f"--set terrain.kind: {sc.terrain.kind!r} is not allowed for collect; allowed: flat")
+    from controller.schedule import ScheduleConfig
+    from go2.scenario import ScenarioError
+
+    total = cc.run_duration_s(ScheduleConfig.from_gait(sc.gait))
+    try:
+        sc = dataclasses.replace(
+            sc,
+            name=f"collect-{pair}",
+            description=f"Teacher data collection on {pair}: {cc.n_samples} two-leg samples in "
+            f"{cc.n_segments} segments of {segment:g} s, CoM targets within {displacement:g} m",
+            duration_s=total,
+            gait=dataclasses.replace(sc.gait, pairs=(pair,)),
+        )
+    except ScenarioError as exc:
+        _fail(str(exc))
+    import time as _time
+
+    from tools.run import RunOptions, launch
+
+    out_dir = out if out is not None else Path("runs") / f"collect-{pair}-{_time.strftime('%Y%m%d-%H%M%S')}"
+    args = (
+        "--collect", pair, "--collect-duration", repr(duration), "--collect-segment", repr(segment),
+        "--collect-displacement", repr(displacement), "--collect-ramp", repr(ramp),
+    )
+    report, rc = launch(
+        RunOptions(scenario=sc, policy="vbl", clock=clock, duration_s=total, out_dir=out_dir,
+                   extra_controller_args=args),
+        echo=None if json_ else typer.echo,
+    )
+    summary_file = out_dir / "controller_summary.json"
+    col: dict[str, Any] = {}
+    if summary_file.is_file():
+        try:
+            col = json.loads(summary_file.read_text()).get("collect") or {}
+        except (OSError, ValueError):
+            col = {}
+    fell = bool(report.get("fell", True))
+    complete = bool(col.get("complete"))
+    result = {
+        "log": str(out_dir / "run.mcap"),
+        "pair": pair,
+        "fell": fell,
+        "complete": complete,
+        "samples": col.get("samples", 0),
+        "samples_expected": cc.n_samples,
+        "segments": col.get("segments", 0),
+        "along_line_m": col.get("along_line_m"),
+        "dz_m": col.get("dz_m"),
+        "saturated_ticks": col.get("saturated_ticks"),
+        "qp_failed_ticks": col.get("qp_failed_ticks"),
+        "wall_s": report.get("wall_s"),
+        "per_segment": col.get("per_segment", []),
+    }
+    if json_:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        typer.echo(f"collect: log {result['log']}")
+        for r in result["per_segment"]:
+            off = ", ".join(f"{x:+.3f}" for x in r["target_offset_m"])
+            typer.echo(
+                f"  segment {r['segment']:3d}: {r['samples']:5d} samples, target offset [{off}] m, "
+                f"saturated {r['saturated_ticks']} ticks"
+            )
+        typer.echo(
+            f"collect: {result['samples']} of {cc.n_samples} samples in {result['segments']} segments; "
+            f"along the line {result['along_line_m']} m, height {result['dz_m']} m; fell: {fell}; "
+            f"wall {result['wall_s']} s"
+        )
+    if rc == 0 and (fell or not complete):
+        if not json_:
+            why = "the robot fell" if fell else f"only {result['samples']} of {cc.n_samples} samples"
+            typer.echo(f"collect: failed: {why}", err=True)
+        rc = 1
     raise typer.Exit(rc)
 
 
