@@ -7,19 +7,31 @@ import pytest
 import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_pipeline import go2_model  # the pipeline's 12-state two-foot VBL model
 
 from controller.nn_policy import TanhPolicy
+from controller.vbl import lqr_weights, riccati
+from go2.constants import CONTROL_DT, SAFETY_BOX
 from trainer.certificate import (
     CertificateError,
+    Conditioning,
+    _nn_spec,
+    _solve_in,
     ellipsoid_bounds,
+    equilibrated_min_eig,
     force_bound_check,
     ibp_bounds,
+    lmi_matrix,
     loop_transform,
     lqr_certificate,
+    lyapunov_conditioning,
     operator_form,
+    recentred_conditioning,
     sample_ellipsoid,
+    scale_system,
     sector_alpha,
     solve_certificate,
+    stack_operator,
     vbar_from_scale,
     zoh,
 )
@@ -228,3 +240,246 @@ def test_force_bound_check() -> None:
     f = u_d + pol(bad.worst_e)
     assert f[2] - 55.0 == pytest.approx(bad.worst_violation_n, rel=1e-9)
     assert bad.n_samples == 504  # 500 samples + 2 × 2 semi-axis ends
+
+
+# --- conditioning: a congruence that leaves the certificate unchanged ---------------------------
+
+
+def _random_conditioning(rng: np.random.Generator, n_x: int, n_phi: int) -> Conditioning:
+    U, _ = np.linalg.qr(rng.normal(size=(n_x, n_x)))
+    T = U @ np.diag(np.exp(rng.uniform(-3, 3, size=n_x))) @ U.T + 0.3 * rng.normal(size=(n_x, n_x))
+    return Conditioning(T, np.exp(rng.uniform(-3, 3, size=n_phi)), "test")
+
+
+def test_conditioning_is_a_congruence() -> None:
+    """blkdiag(T, D, T, D) · LMI(Q1, q2) · blkdiag(T, D, T, D)ᵀ = LMI of the transformed data at
+    (T Q1 Tᵀ, d² q2); safety rows, sector ties and log det map as documented."""
+    rng = np.random.default_rng(7)
+    n_x, n_u = 5, 2
+    W = _net(rng, n_x, 4, 3, n_u)
+    A = np.eye(n_x) + 0.05 * rng.normal(size=(n_x, n_x))
+    B = 0.1 * rng.normal(size=(n_x, n_u))
+    h = rng.uniform(0.5, 2.0, size=n_x)
+    sysx = scale_system(A, B, np.ones(n_x), np.ones(n_u), None, h)
+    v_bar = vbar_from_scale(W[0], W[1], sysx.x_box, 0.3)
+    spec = _nn_spec(sysx, W, v_bar)
+    cond = _random_conditioning(rng, n_x, 7)
+    G = rng.normal(size=(n_x, n_x))
+    Q1 = G @ G.T + 0.1 * np.eye(n_x)
+    q2 = rng.uniform(0.1, 3.0, size=7)
+    Qt, qt = cond.T @ Q1 @ cond.T.T, cond.d**2 * q2
+    C = scipy.linalg.block_diag(cond.T, np.diag(cond.d), cond.T, np.diag(cond.d))
+    # the original LMI assembled independently of the conditioning code
+    L = stack_operator(loop_transform(operator_form(*W), sector_alpha(v_bar))) @ scipy.linalg.block_diag(
+        Q1, np.diag(q2))
+    M = lmi_matrix(sysx.A_x, sysx.B_x, Q1, q2, L)
+    np.testing.assert_allclose(spec.lmi(Q1, q2), M, rtol=1e-12, atol=1e-12)
+    Mt = spec.conditioned(cond).lmi(Qt, qt)
+    np.testing.assert_allclose(Mt, C @ M @ C.T, rtol=1e-9, atol=1e-9 * np.abs(Mt).max())
+    # round trip, linear rows, log det
+    Q1b, q2b = cond.to_original(Qt, qt)
+    np.testing.assert_allclose(Q1b, Q1, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(q2b, q2, rtol=1e-12)
+    rows, rows_t = spec.rows(), spec.conditioned(cond).rows()
+    np.testing.assert_allclose(np.einsum("ij,jk,ik->i", rows_t, Qt, rows_t),
+                               np.einsum("ij,jk,ik->i", rows, Q1, rows), rtol=1e-9)
+    assert np.linalg.slogdet(Qt)[1] - 2 * np.linalg.slogdet(cond.T)[1] == pytest.approx(
+        np.linalg.slogdet(Q1)[1], abs=1e-9)
+    # recentring maps the point to (I, 1)
+    rc = recentred_conditioning(Q1, q2)
+    np.testing.assert_allclose(rc.T @ Q1 @ rc.T.T, np.eye(n_x), atol=1e-10)
+    np.testing.assert_allclose(rc.d**2 * q2, 1.0, rtol=1e-12)
+
+
+def test_equilibrated_min_eig() -> None:
+    rng = np.random.default_rng(8)
+    G = rng.normal(size=(6, 6))
+    M = G @ G.T + 1e-3 * np.eye(6)
+    D = np.diag(np.exp(rng.uniform(-12, 12, size=6)))  # entries spread over 1e10
+    e = equilibrated_min_eig(M)
+    assert 0 < e <= 1
+    assert equilibrated_min_eig(D @ M @ D) == pytest.approx(e, rel=1e-8)
+    bad = M - 1.01 * np.linalg.eigvalsh(M)[0] * np.eye(6)  # smallest eigenvalue just below 0
+    assert equilibrated_min_eig(bad) < 0 and equilibrated_min_eig(D @ bad @ D) < 0
+
+
+def test_pendulum_optimum_is_coordinate_free() -> None:
+    """The same certificate SDP solved in identity, Lyapunov and random coordinates: the same
+    optimum (log det Q1), and each solution, mapped back, satisfies the original LMI (min eig > 0)."""
+    Ad, Bd, K = _pendulum()
+    pol = _imitating_policy(K)
+    sysx = scale_system(Ad, Bd, pol.e_scale, pol.du_scale, None, H_BOX)
+    W = (pol.W1, pol.W2, pol.W3)
+    v_bar = vbar_from_scale(pol.W1, pol.W2, sysx.x_box, 0.25)
+    spec = _nn_spec(sysx, W, v_bar)
+    A_lin = sysx.A_x + sysx.B_x @ pol.W3 @ pol.W2 @ pol.W1
+    conds = [Conditioning(np.eye(2), np.ones(8), "identity"),
+             lyapunov_conditioning(A_lin, spec.rows(), 1.0 / v_bar),
+             _random_conditioning(np.random.default_rng(9), 2, 8)]
+    lds = []
+    for cond in conds:
+        res = _solve_in(spec, cond, "logdet", 1e-7, ("CLARABEL",))
+        assert res["status"] == "optimal", (cond.kind, res["attempts"])
+        Q1, q2 = res["Q1"], res["q2"]
+        L = stack_operator(loop_transform(operator_form(*W), sector_alpha(v_bar))) @ scipy.linalg.block_diag(
+            Q1, np.diag(q2))
+        M = lmi_matrix(sysx.A_x, sysx.B_x, Q1, q2, L)
+        assert np.linalg.eigvalsh(M)[0] > 0 and equilibrated_min_eig(M) > 0, cond.kind
+        assert np.all(np.einsum("ij,jk,ik->i", spec.rows(), Q1, spec.rows()) <= 1 + 1e-6)
+        lds.append(res["logdet"])
+    np.testing.assert_allclose(lds, lds[0], atol=1e-3)
+
+
+# --- the Go2 two-leg model (12 states), the problem the pipeline certifies ---------------------
+
+
+def _go2():
+    A, B, _, _ = go2_model()
+    Q, R = lqr_weights(2)
+    K = np.linalg.solve(R, B.T @ riccati(A, B, Q, R))
+    Ad, Bd = zoh(A, B, CONTROL_DT)
+    return A, B, K, Ad, Bd, SAFETY_BOX
+
+
+def _go2_policy(K: np.ndarray, box: np.ndarray, seed: int = 0) -> TanhPolicy:
+    """A 12-10-10-6 network fitted to the teacher δu = −K e by least squares on samples of 2 % of
+    the box (as the pipeline's data): W1 spans K's row space (+ 4 small random rows), W2 random,
+    W3 = lstsq(hidden features, targets); du_scale the teacher's RMS as in the trainer."""
+    rng = np.random.default_rng(seed)
+    e = rng.uniform(-1, 1, size=(4000, 12)) * box * 0.02
+    du = -e @ K.T
+    du_scale = np.maximum(np.sqrt(np.mean(du**2, axis=0)), 1.0)
+    x, y = e / box, du / du_scale
+    G = -(K * box) / du_scale[:, None]
+    W1 = np.vstack([np.linalg.svd(G)[2][:6], 0.03 * rng.normal(size=(4, 12))])
+    W2 = np.eye(10) + 0.06 * rng.normal(size=(10, 10))
+    feats = np.tanh(np.tanh(x @ W1.T) @ W2.T)
+    W3 = np.linalg.lstsq(feats, y, rcond=None)[0].T
+    return TanhPolicy(W1, W2, W3, e_scale=box, du_scale=du_scale)
+
+
+def test_go2_lqr_certificate() -> None:
+    _, _, K, Ad, Bd, box = _go2()
+    cert = lqr_certificate(Ad, Bd, K)
+    assert cert.feasible, cert.reason
+    assert cert.status == "optimal" and cert.solver == "CLARABEL"
+    assert cert.lmi_min_eig > 0 and cert.lmi_min_eig_raw > 0 and cert.verified
+    assert cert.spectral_radius < 1 and np.all(cert.extent <= box * (1 + 1e-6))
+    d = cert.to_dict()
+    assert d["transform"]["kind"] and len(d["transform"]["T"]) == 12 and d["condition_number"]["T"] >= 1
+    print(f"\nGo2 LQR: log det P {cert.logdet_P:.3f} (x = e / box), semi-axes {np.round(cert.semi_axes, 4)}, "
+          f"{cert.seconds:.2f} s, lmi_min_eig {cert.lmi_min_eig:.2e} (raw {cert.lmi_min_eig_raw:.2e})")
+
+
+def _check_go2_network_certificate(cert, pol: TanhPolicy, Ad: np.ndarray, Bd: np.ndarray, box: np.ndarray) -> None:
+    assert cert.feasible, cert.reason
+    assert cert.status == "optimal" and cert.solver == "CLARABEL"
+    assert cert.verified and cert.verify_fraction == 1.0
+    assert cert.lmi_min_eig > 0 and cert.lmi_min_eig_raw > 0 and cert.lmi_min_eig_conditioned > 0
+    assert cert.spectral_radius < 1
+    # the certificate holds in the original coordinates: LMI re-assembled here, independently
+    W = (pol.W1, pol.W2, pol.W3)
+    sysx = scale_system(Ad, Bd, pol.e_scale, pol.du_scale)
+    L = stack_operator(loop_transform(operator_form(*W), cert.alpha)) @ scipy.linalg.block_diag(
+        cert.Q1, np.diag(1.0 / cert.lam))
+    M = lmi_matrix(sysx.A_x, sysx.B_x, cert.Q1, 1.0 / cert.lam, L)
+    assert np.linalg.eigvalsh(M)[0] > 0
+    np.testing.assert_allclose(cert.P @ cert.Q1, np.eye(12), atol=1e-6)
+    assert np.all(np.einsum("ij,jk,ik->i", pol.W1, cert.Q1, pol.W1) <= cert.v_bar[:10] ** 2 * (1 + 1e-6))
+    assert np.all(cert.extent <= box * (1 + 1e-6))
+    rep = cert.verify(4000, seed=3)
+    assert rep.fraction == 1.0 and rep.max_decrease_ratio < 1.0
+
+
+def test_go2_network_fit_is_pipeline_quality() -> None:
+    _, _, K, _, _, box = _go2()
+    pol = _go2_policy(K, box)
+    x = np.random.default_rng(1).uniform(-0.02, 0.02, size=(2000, 12))
+    y = -(x * box) @ K.T / pol.du_scale
+    rel = np.mean((pol.batch(x * box) / pol.du_scale - y) ** 2) / np.mean(y**2)
+    assert rel < 1e-3  # as good as the pipeline's pre-training (relative MSE 5e-4 reported there)
+
+
+def test_go2_network_certificate_one_scale() -> None:
+    """One SDP of the grid (s = 1/4) from the Lyapunov start: Clarabel optimal, verified."""
+    _, _, K, Ad, Bd, box = _go2()
+    pol = _go2_policy(K, box)
+    cert = solve_certificate(Ad, Bd, pol, scales=(0.25,), solvers=("CLARABEL",), n_verify=4000)
+    _check_go2_network_certificate(cert, pol, Ad, Bd, box)
+    assert cert.vbar_scale == 0.25
+
+
+@pytest.mark.slow
+def test_go2_network_certificate_search() -> None:
+    """The default search (as ``trainer.pipeline.certify`` without stored scales); prints the figures."""
+    _, _, K, Ad, Bd, box = _go2()
+    pol = _go2_policy(K, box)
+    cert = solve_certificate(Ad, Bd, pol, n_verify=4000)
+    _check_go2_network_certificate(cert, pol, Ad, Bd, box)
+    one = solve_certificate(Ad, Bd, pol, scales=(0.25,), solvers=("CLARABEL",), n_verify=500)
+    assert cert.logdet_Q1 >= one.logdet_Q1 - 1e-6  # the search keeps the best scale
+    lqr = lqr_certificate(Ad, Bd, K)
+    print(f"\nGo2 NN: log det P {cert.logdet_P:.3f} vs teacher LQR {lqr.logdet_P:.3f} (x = e / box), "
+          f"s = {cert.vbar_scale:.4g}, semi-axes {np.round(cert.semi_axes, 4)}, {cert.seconds:.1f} s, "
+          f"cond Q1 {cert.condition_number['Q1']:.3g} -> {cert.condition_number['Q1_conditioned']:.3g}")
+
+
+def test_go2_infeasible_sector_and_unstable_network_are_reported() -> None:
+    _, _, K, Ad, Bd, box = _go2()
+    pol = _go2_policy(K, box)
+    # the full IBP bounds (s = 1) give sectors too wide for ~0.6 % contraction per step: phase 1
+    # finds no strictly feasible point
+    r1, _ = ibp_bounds(pol.W1, pol.W2, box / box)
+    cert = solve_certificate(Ad, Bd, pol, v_bar=r1, solvers=("CLARABEL",), n_verify=200)
+    assert not cert.feasible
+    assert cert.reason.startswith("LMI infeasible: phase-1"), cert.reason
+    assert cert.phase1_t is not None and cert.phase1_t <= cert.margin
+    # a network whose linearisation destabilises the plant: said so, no SDP solved
+    bad = TanhPolicy(pol.W1, pol.W2, -pol.W3, e_scale=pol.e_scale, du_scale=pol.du_scale)
+    cert = solve_certificate(Ad, Bd, bad)
+    assert not cert.feasible and cert.spectral_radius > 1
+    assert "spectral radius" in cert.reason and cert.attempts == []
+
+
+def test_admm_ql_step_conditioning_keeps_the_optimum() -> None:
+    """trainer.admm.ql_step solves in conditioned coordinates; its optimum equals the one of the
+    SDP written directly in the scaled coordinates (same objective, same constraints)."""
+    import cvxpy as cp
+
+    from trainer.admm import AdmmConfig, ql_step
+
+    Ad, Bd, K = _pendulum()
+    pol = _imitating_policy(K)
+    sysx = scale_system(Ad, Bd, pol.e_scale, pol.du_scale, None, H_BOX)
+    W = (pol.W1, pol.W2, pol.W3)
+    v_bar = vbar_from_scale(pol.W1, pol.W2, sysx.x_box, 0.25)
+    Nt = stack_operator(loop_transform(operator_form(*W), sector_alpha(v_bar)))
+    Y = 0.01 * np.random.default_rng(4).normal(size=Nt.shape)
+    cfg = AdmmConfig(rho=10.0, eta_roa=1.0, solvers=("CLARABEL",))
+    ql = ql_step(sysx, W, v_bar, Y, cfg)
+    assert not isinstance(ql, dict), ql
+    # the direct formulation
+    Q1 = cp.Variable((2, 2), symmetric=True)
+    q2 = cp.Variable(8)
+    L = cp.Variable(Nt.shape)
+    Q = cp.bmat([[Q1, np.zeros((2, 8))], [np.zeros((8, 2)), cp.diag(q2)]])
+    R = Nt @ Q - L
+    M = cp.bmat([[Q1, np.zeros((2, 8)), (sysx.A_x @ Q1 + sysx.B_x @ L[:1, :2]).T, L[1:, :2].T],
+                 [np.zeros((8, 2)), cp.diag(q2), (sysx.B_x @ L[:1, 2:]).T, L[1:, 2:].T],
+                 [sysx.A_x @ Q1 + sysx.B_x @ L[:1, :2], sysx.B_x @ L[:1, 2:], Q1, np.zeros((2, 8))],
+                 [L[1:, :2], L[1:, 2:], np.zeros((8, 2)), cp.diag(q2)]])
+    rows = np.vstack([sysx.H_x, pol.W1 / v_bar[:4, None]])
+    obj = cfg.eta_roa * cp.log_det(Q1) - cp.sum(cp.multiply(Y, R)) - cfg.rho / 2 * cp.sum_squares(R)
+    prob = cp.Problem(cp.Maximize(obj), [0.5 * (M + M.T) >> cfg.margin * np.eye(20),
+                                         cp.sum(cp.multiply(rows @ Q1, rows), axis=1) <= 1])
+    prob.solve(solver="CLARABEL")
+    assert prob.status == "optimal"
+
+    def objective(Q1v, q2v, Lv):
+        Rv = Nt @ scipy.linalg.block_diag(Q1v, np.diag(q2v)) - Lv
+        return cfg.eta_roa * np.linalg.slogdet(Q1v)[1] - np.sum(Y * Rv) - cfg.rho / 2 * np.sum(Rv**2)
+
+    assert objective(ql.Q1, ql.q2, ql.L) == pytest.approx(prob.value, abs=1e-4)
+    assert ql.logdet_Q1 == pytest.approx(np.linalg.slogdet(Q1.value)[1], abs=1e-3)
+    assert np.all(np.einsum("ij,jk,ik->i", rows, ql.Q1, rows) <= 1 + 1e-6)
+    assert equilibrated_min_eig(lmi_matrix(sysx.A_x, sysx.B_x, ql.Q1, ql.q2, ql.L)) > 0  # feasible as mapped back

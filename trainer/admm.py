@@ -6,7 +6,8 @@ Start: (Q, L) from the SDP step with the initial weights and Y = 0. Per macro-it
 (1) perturb the previous weights by ±``perturb`` (relative, uniform) and run Adam on the weights
     with Q, L, Y fixed (gradients flow through α(W));
 (2) the (Q, L) SDP with the network fixed: max η_ROA·log det Q1 − tr(Yᵀ(ÑQ − L)) − ρ/2‖ÑQ − L‖²_F
-    s.t. LMI (5) in (Q1, Q2, L) ≻ margin·I, (6) and the sector tie W1_i Q1 W1_iᵀ <= v̄1_i²;
+    s.t. LMI (5) in (Q1, Q2, L) ≻ margin·I, (6) and the sector tie W1_i Q1 W1_iᵀ <= v̄1_i²
+    (solved in the conditioned coordinates of ``trainer.certificate``, warm-started from the last step);
 (3) Y ← Y + ρ(ÑQ − L).
 Stop when the relative change of ‖ÑQ − L‖_F is below ``tol_rel`` (checked from ``min_iter``
 macro-iterations on: the first change is measured against the Y = 0 start) or after ``max_iter``.
@@ -36,11 +37,18 @@ from trainer.certificate import (
     DEFAULT_SCALES,
     OPTIMAL,
     Certificate,
+    CertificateError,
+    Conditioning,
     ScaledSystem,
+    _nn_spec,
+    _solve_conditioned,
     cp_lmi,
+    lyapunov_conditioning,
+    recentred_conditioning,
     scale_system,
     solve_certificate,
     solve_problem,
+    stack_operator,
     transformed_operator,
     vbar_from_scale,
 )
@@ -118,28 +126,60 @@ class _QL:
         return scipy.linalg.block_diag(self.Q1, np.diag(self.q2))
 
 
+def _start_conditioning(
+    sysx: ScaledSystem, W: Weights, v_bar: np.ndarray, prev: _QL | None, cfg: AdmmConfig
+) -> Conditioning:
+    """Solve coordinates of the (Q, L) step (``trainer.certificate.Conditioning``): the previous
+    (Q1, q2) recentred; for the first step the certificate SDP (L = ÑQ, a restriction of this one)
+    from the Lyapunov transform of the linearised loop, recentred on its point when it has one
+    (seconds with Clarabel, where the first step alone fell back to SCS for ~80 s on the Go2
+    model); else that Lyapunov transform; else the identity."""
+    if prev is not None and np.all(np.isfinite(prev.Q1)) and np.all(prev.q2 > 0):
+        return recentred_conditioning(prev.Q1, prev.q2)
+    spec = _nn_spec(sysx, W, v_bar)
+    try:
+        lyap = lyapunov_conditioning(sysx.A_x + sysx.B_x @ W[2] @ W[1] @ W[0], spec.rows(), 1.0 / v_bar)
+    except (CertificateError, np.linalg.LinAlgError):
+        return Conditioning(np.eye(sysx.A_x.shape[0]), 1.0 / v_bar, "identity")
+    res = _solve_conditioned(spec, cfg.margin, cfg.solvers[:1], lyap)
+    if "Q1" in res and np.all(np.isfinite(res["Q1"])) and np.all(res["q2"] > 0):
+        return recentred_conditioning(res["Q1"], res["q2"])
+    return lyap
+
+
 def ql_step(
-    sysx: ScaledSystem, W: Weights, v_bar: np.ndarray, Y: np.ndarray, cfg: AdmmConfig
+    sysx: ScaledSystem, W: Weights, v_bar: np.ndarray, Y: np.ndarray, cfg: AdmmConfig, prev: _QL | None = None
 ) -> _QL | dict:
-    """Step (2): the (Q, L) SDP with the network fixed. Returns _QL, or a dict with the failed status."""
+    """Step (2): the (Q, L) SDP with the network fixed. Returns _QL, or a dict with the failed status.
+
+    Solved in the conditioned coordinates of ``trainer.certificate`` (x̃ = T x, channels scaled by
+    d; ``prev``: the previous step's answer, recentred): LMI (5) is a congruence of the original
+    one, the linear rows are unchanged, and L maps as L = R_u⁻¹ L̃ R_x⁻ᵀ with R_u = blkdiag(I, D),
+    R_x = blkdiag(T, D). The objective is the original one (log det Q1 up to a constant; the
+    multiplier and penalty terms on ÑQ − L in the original coordinates), so only the numerics
+    change. The returned Q1, q2, L are in the original scaled coordinates.
+    """
     t0 = time.perf_counter()
-    Nt, _ = transformed_operator(W, v_bar)
+    cond = _start_conditioning(sysx, W, v_bar, prev, cfg)
+    spec = _nn_spec(sysx, W, v_bar)
+    cs = spec.conditioned(cond)
+    Nt_c = stack_operator(cs.lt)
     n_x = sysx.A_x.shape[0]
     n_u = sysx.B_x.shape[1]
-    n1 = W[0].shape[0]
     n_phi = v_bar.shape[0]
+    Ru_i = np.diag(np.concatenate([np.ones(n_u), 1.0 / cond.d]))
+    Rx_i = scipy.linalg.block_diag(cond.Ti, np.diag(1.0 / cond.d))
     Q1 = cp.Variable((n_x, n_x), symmetric=True)
     q2 = cp.Variable(n_phi)
     Q2 = cp.diag(q2)
     L = cp.Variable((n_u + n_phi, n_x + n_phi))
     Q = cp.bmat([[Q1, np.zeros((n_x, n_phi))], [np.zeros((n_phi, n_x)), Q2]])
-    R = Nt @ Q - L
-    M = cp_lmi(sysx.A_x, sysx.B_x, Q1, Q2, L, n_u)
-    W1 = W[0]
+    R = Ru_i @ (Nt_c @ Q - L) @ Rx_i.T  # ÑQ − L in the original coordinates
+    M = cp_lmi(cs.A, cs.B, Q1, Q2, L, n_u)
+    rows = cs.rows()
     cons = [
         M >> cfg.margin * np.eye(M.shape[0]),
-        cp.sum(cp.multiply(sysx.H_x @ Q1, sysx.H_x), axis=1) <= 1.0,
-        cp.sum(cp.multiply(W1 @ Q1, W1), axis=1) <= v_bar[:n1] ** 2,
+        cp.sum(cp.multiply(rows @ Q1, rows), axis=1) <= 1.0,
     ]
     obj = cfg.eta_roa * cp.log_det(Q1) - cp.sum(cp.multiply(Y, R)) - cfg.rho / 2.0 * cp.sum_squares(R)
     prob = cp.Problem(cp.Maximize(obj), cons)
@@ -147,12 +187,12 @@ def ql_step(
     seconds = time.perf_counter() - t0
     if status not in USABLE or Q1.value is None or q2.value is None or L.value is None:
         return {"status": status, "solver": solver, "attempts": attempts, "seconds": seconds}
-    Q1v = 0.5 * (Q1.value + Q1.value.T)
+    Q1v, q2v = cond.to_original(0.5 * (Q1.value + Q1.value.T), np.asarray(q2.value, dtype=np.float64))
     sign, ld = np.linalg.slogdet(Q1v)
     return _QL(
         Q1=Q1v,
-        q2=np.asarray(q2.value, dtype=np.float64),
-        L=np.asarray(L.value, dtype=np.float64),
+        q2=q2v,
+        L=Ru_i @ np.asarray(L.value, dtype=np.float64) @ Rx_i.T,
         status=status,
         solver=solver,
         logdet_Q1=float(ld) if sign > 0 else float("-inf"),
@@ -263,7 +303,7 @@ def admm_train(
             t1 = time.perf_counter()
             # (2) (Q, L) with the network fixed.
             vb = vbar(W)
-            new = ql_step(sysx, W, vb, Y, cfg)
+            new = ql_step(sysx, W, vb, Y, cfg, prev=ql)
             t2 = time.perf_counter()
             if isinstance(new, _QL):
                 ql, status, solver = new, new.status, new.solver

@@ -22,8 +22,22 @@ E(P)); second layer v̄2 = |W2| tanh(v̄1), the interval bound through the first
 sector width (α) against the ellipsoid size; ``solve_certificate`` searches it on a log grid and
 keeps the largest log det Q1. v̄ is floored at ``V_BAR_MIN`` so a zero row of W1 stays defined.
 
+**Numerics (``Conditioning``).** At 500 Hz the closed loop has modes from about −3 /s to −335 /s,
+A_Σ ≈ I with ~1 % contraction per step on the slow mode, and in the Table-I coordinates the
+optimal Q1 has a condition number of 1e4–1e5 and the multipliers q2 spread over 1e5: Clarabel
+stopped with NumericalError on every 12-state network SDP. Each SDP is therefore solved after a
+congruence C = blkdiag(T, D, T, D) (x̃ = T x, network channels v̂ = D v), which maps a certificate
+to a certificate (P = Tᵀ P̃ T, q2 = q̂ / d², log det Q1 = log det Q̃1 − 2 log|det T|): the first T
+from the discrete Lyapunov matrix of the nominal closed loop (so the loop contracts in the
+identity metric), d = 1/v̄; later ones recentred on the previous solution (Q̃1 = I, q̂ = 1,
+continuation along the s grid), a non-optimal answer is re-solved recentred on itself, and a
+phase-1 max-margin SDP separates an infeasible LMI from a numerical failure. ``margin`` applies in
+these coordinates, where the LMI's diagonal blocks are ≈ I (a relative margin). The answer is
+always mapped back to x = e / e_scale and checked there.
+
 Only an "optimal" solver status, a positive minimum eigenvalue of the LMI re-assembled in numpy
-from the solution, and a sampled verification with the real nonlinear network count as feasible.
+from the solution in x = e / e_scale (equilibrated by its diagonal, ``equilibrated_min_eig``), and a
+sampled verification with the real nonlinear network count as feasible.
 """
 
 from __future__ import annotations
@@ -302,6 +316,14 @@ def cp_lmi(
     return 0.5 * (M + M.T)
 
 
+#: Solver options. Clarabel: the compact chordal format (cvxpy's default) failed with
+#: NumericalError on most conditioned 12-state network SDPs where the non-compact one solved them.
+CLARABEL_OPTIONS: dict[str, Any] = {"chordal_decomposition_compact": False}
+SCS_OPTIONS: dict[str, Any] = {"eps_abs": 1e-7, "eps_rel": 1e-7}
+#: Statuses after which the variables hold no usable point.
+_NO_POINT = ("solver_error", "infeasible", "unbounded", "infeasible_inaccurate", "unbounded_inaccurate")
+
+
 def solve_problem(problem: cp.Problem, solvers: Sequence[str]) -> tuple[str, str, list[dict]]:
     """Solve with each solver in turn until one reports optimal -> (status, solver, attempts).
 
@@ -317,7 +339,9 @@ def solve_problem(problem: cp.Problem, solvers: Sequence[str]) -> tuple[str, str
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # inaccuracy shows in the status
                 if name == "SCS":
-                    problem.solve(solver=name, eps_abs=1e-7, eps_rel=1e-7, max_iters=SCS_MAX_ITERS)
+                    problem.solve(solver=name, max_iters=SCS_MAX_ITERS, **SCS_OPTIONS)
+                elif name == "CLARABEL":
+                    problem.solve(solver=name, **CLARABEL_OPTIONS)
                 else:
                     problem.solve(solver=name)
             entry["status"] = str(problem.status)
@@ -330,6 +354,234 @@ def solve_problem(problem: cp.Problem, solvers: Sequence[str]) -> tuple[str, str
         if status == OPTIMAL:
             break
     return status, used, attempts
+
+
+# ---------------------------------------------------------------------------------------------
+# Conditioning (a congruence that leaves the certificate unchanged)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Conditioning:
+    """Coordinates the SDP is solved in: x̃ = T x (state), v̂ = d ⊙ v and ẑ = d ⊙ z (network channels).
+
+    With C = blkdiag(T, diag(d), T, diag(d)), LMI (5) in (Q1, q2) equals Cᵀ⁻¹·(LMI (5) of the
+    transformed data in Q̃1 = T Q1 Tᵀ, q̂ = d² q2)·C⁻¹, a congruence: one is positive definite exactly
+    when the other is, the safety rows and sector ties are unchanged, and
+    log det Q1 = log det Q̃1 − 2 log|det T|. The transformed data: A_t = T A_x T⁻¹, B_t = T B_x,
+    H_t = H_x T⁻¹, W1_t = W1 T⁻¹, Ñ_vx → D Ñ_vx T⁻¹, Ñ_vw → D Ñ_vw D⁻¹, Ñ_ux → Ñ_ux T⁻¹,
+    Ñ_uw → Ñ_uw D⁻¹ (D = diag(d)). d is None for the linear (LQR) certificate.
+    """
+
+    T: np.ndarray
+    d: np.ndarray | None
+    kind: str  # "identity" | "lyapunov" | "recentred" | "phase1"
+
+    @property
+    def Ti(self) -> np.ndarray:
+        return np.linalg.inv(self.T)
+
+    def to_original(self, Qt: np.ndarray, qt: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """(Q̃1, q̂) -> (Q1, q2) in the scaled coordinates x = e / e_scale."""
+        Ti = self.Ti
+        Q1 = Ti @ Qt @ Ti.T
+        q2 = None if qt is None or self.d is None else np.asarray(qt) / self.d**2
+        return 0.5 * (Q1 + Q1.T), q2
+
+
+def spectral_radius(A: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def equilibrated_min_eig(M: np.ndarray) -> float:
+    """Smallest eigenvalue of D^-1/2 M D^-1/2, D = diag(M): a diagonal congruence (positive definite
+    exactly when M is) that is free of M's scale (unit diagonal, so the value is in (0, 1] when M ≻ 0).
+
+    The plain min eigenvalue carries a rounding error of about 1e-16·‖M‖, and ‖M‖ reaches 1e10+
+    when a sector multiplier q2_i is large (an inactive channel); this one does not.
+    """
+    dg = np.diag(M)
+    if np.any(~np.isfinite(M)) or np.any(dg <= 0):
+        return float(np.min(dg)) if np.all(np.isfinite(dg)) else float("nan")
+    s = 1.0 / np.sqrt(dg)
+    return float(np.linalg.eigvalsh(s[:, None] * M * s[None, :])[0])
+
+
+def lyapunov_conditioning(
+    A_cl: np.ndarray, rows: np.ndarray, d: np.ndarray | None = None
+) -> Conditioning:
+    """T from the discrete Lyapunov matrix of a Schur-stable closed loop: A_clᵀPA_cl − P = −I,
+    P = LLᵀ, T = c·Lᵀ, so the nominal loop T A_cl T⁻¹ contracts in the identity metric and Q̃1 = I is
+    the Lyapunov ellipsoid, shrunk by c until every linear row r (safety rows, sector ties) has
+    r Q1 rᵀ <= 1. Raises CertificateError when A_cl is not Schur stable."""
+    rho = spectral_radius(A_cl)
+    if not rho < 1.0:
+        raise CertificateError(f"A_cl: spectral radius {rho:.6g}, expected < 1 for a Lyapunov transform")
+    n = A_cl.shape[0]
+    P = scipy.linalg.solve_discrete_lyapunov(A_cl.T, np.eye(n))
+    Lc = np.linalg.cholesky(0.5 * (P + P.T))
+    Q0 = scipy.linalg.cho_solve((Lc, True), np.eye(n))
+    c = np.sqrt(np.max(np.einsum("ij,jk,ik->i", rows, Q0, rows)))
+    return Conditioning(c * Lc.T, d, "lyapunov")
+
+
+def recentred_conditioning(Q1: np.ndarray, q2: np.ndarray | None, kind: str = "recentred") -> Conditioning:
+    """T, d with T Q1 Tᵀ = I and d² q2 = 1: the given point becomes (I, 1) (eigenvalues floored at
+    1e-12 of the largest, so an inaccurate or nearly singular point still gives a transform)."""
+    w, V = np.linalg.eigh(0.5 * (Q1 + Q1.T))
+    w = np.maximum(w, 1e-12 * max(float(w[-1]), 1e-300))
+    T = (V / np.sqrt(w)).T
+    d = None
+    if q2 is not None:
+        q = np.asarray(q2, dtype=np.float64)
+        d = 1.0 / np.sqrt(np.maximum(q, 1e-12 * max(float(np.max(q)), 1e-300)))
+    return Conditioning(T, d, kind)
+
+
+class _Spec(NamedTuple):
+    """One certificate SDP in scaled coordinates. nn: x⁺ = A x + B y with the network (lt, W1, v1);
+    linear: x⁺ = A x (the closed loop, B and lt None)."""
+
+    A: np.ndarray
+    B: np.ndarray | None
+    H: np.ndarray
+    lt: LoopTransformed | None
+    W1: np.ndarray | None
+    v1: np.ndarray | None
+
+    @property
+    def nn(self) -> bool:
+        return self.lt is not None
+
+    def rows(self) -> np.ndarray:
+        """Linear rows r with r Q1 rᵀ <= 1: safety rows and (nn) the sector ties W1_i / v̄1_i."""
+        return self.H if not self.nn else np.vstack([self.H, self.W1 / self.v1[:, None]])
+
+    def lmi(self, Q1: np.ndarray, q2: np.ndarray | None) -> np.ndarray:
+        """LMI (5) (or the linear [[Q1, Q1Aᵀ], [AQ1, Q1]]) in numpy, these coordinates."""
+        if not self.nn:
+            m = np.block([[Q1, (self.A @ Q1).T], [self.A @ Q1, Q1]])
+            return 0.5 * (m + m.T)
+        L = stack_operator(self.lt) @ scipy.linalg.block_diag(Q1, np.diag(q2))
+        return lmi_matrix(self.A, self.B, Q1, q2, L)
+
+    def conditioned(self, cond: Conditioning) -> _Spec:
+        """The same SDP in the coordinates of ``cond`` (see ``Conditioning``)."""
+        T, Ti = cond.T, cond.Ti
+        A = T @ self.A @ Ti
+        H = self.H @ Ti
+        if not self.nn:
+            return _Spec(A, None, H, None, None, None)
+        d = cond.d
+        lt = LoopTransformed(
+            d[:, None] * (self.lt.Nt_vx @ Ti),
+            d[:, None] * self.lt.Nt_vw / d[None, :],
+            self.lt.Nt_ux @ Ti,
+            self.lt.Nt_uw / d[None, :],
+        )
+        return _Spec(A, T @ self.B, H, lt, self.W1 @ Ti, self.v1)
+
+
+def _sdp(spec: _Spec, objective: str, margin: float) -> tuple[cp.Problem, cp.Variable, cp.Variable | None, Any]:
+    """cvxpy problem of ``spec`` (already conditioned). objective "logdet": max log det Q1 s.t.
+    LMI ≻ margin·I and the linear rows; "margin" (phase 1): max t s.t. LMI ⪰ t·I,
+    tr Q1 + Σ q2 <= n_x + n_φ (the LMI is homogeneous, so t* > 0 iff it is strictly feasible)."""
+    n_x = spec.A.shape[0]
+    Q1 = cp.Variable((n_x, n_x), symmetric=True)
+    q2 = None
+    if spec.nn:
+        lt = spec.lt
+        n_phi = lt.Nt_vw.shape[0]
+        q2 = cp.Variable(n_phi)
+        Q2 = cp.diag(q2)
+        L = cp.bmat([[lt.Nt_ux @ Q1, lt.Nt_uw @ Q2], [lt.Nt_vx @ Q1, lt.Nt_vw @ Q2]])
+        M = cp_lmi(spec.A, spec.B, Q1, Q2, L, spec.B.shape[1])
+        size = n_x + n_phi
+    else:
+        M = cp.bmat([[Q1, (spec.A @ Q1).T], [spec.A @ Q1, Q1]])
+        M = 0.5 * (M + M.T)
+        size = n_x
+    rows = spec.rows()
+    if objective == "logdet":
+        cons = [M >> margin * np.eye(M.shape[0]), cp.sum(cp.multiply(rows @ Q1, rows), axis=1) <= 1.0]
+        return cp.Problem(cp.Maximize(cp.log_det(Q1)), cons), Q1, q2, None
+    t = cp.Variable()
+    tr = cp.trace(Q1) + (cp.sum(q2) if q2 is not None else 0.0)
+    cons = [M >> t * np.eye(M.shape[0]), tr <= size, t <= 1.0]
+    return cp.Problem(cp.Maximize(t), cons), Q1, q2, t
+
+
+def _solve_in(spec: _Spec, cond: Conditioning, objective: str, margin: float, solvers: Sequence[str]) -> dict:
+    """Solve ``spec`` in the coordinates of ``cond``; the point comes back in the original ones."""
+    cs = spec.conditioned(cond)
+    prob, Q1, q2, t = _sdp(cs, objective, margin)
+    status, solver, attempts = solve_problem(prob, solvers)
+    for a in attempts:
+        a.update(transform=cond.kind, objective=objective)
+    out: dict[str, Any] = {"status": status, "solver": solver, "attempts": attempts, "cond": cond}
+    if status in _NO_POINT or Q1.value is None or (q2 is not None and q2.value is None):
+        return out
+    Qt = 0.5 * (Q1.value + Q1.value.T)
+    qt = None if q2 is None else np.asarray(q2.value, dtype=np.float64)
+    out["Qt"], out["qt"] = Qt, qt
+    out["Q1"], out["q2"] = cond.to_original(Qt, qt)
+    if t is not None and t.value is not None:
+        out["t"] = float(t.value)
+        attempts[-1]["t"] = out["t"]
+    sign, ld_t = np.linalg.slogdet(Qt)
+    _, ld_T = np.linalg.slogdet(cond.T)
+    out["logdet"] = float(ld_t - 2.0 * ld_T) if sign > 0 else float("-inf")
+    out["lmi_min_eig_conditioned"] = float(np.linalg.eigvalsh(cs.lmi(Qt, qt))[0])
+    return out
+
+
+def _solve_conditioned(
+    spec: _Spec, margin: float, solvers: Sequence[str], start: Conditioning, max_polish: int = 2
+) -> dict:
+    """max log det Q1 for ``spec``, numerically guarded:
+
+    1. solve in the coordinates ``start`` (a Lyapunov transform, or the previous solution recentred);
+    2. if the answer is not optimal but has a point, recentre on it (Q̃1 = I, q̂ = 1) and re-solve
+       (up to ``max_polish`` times);
+    3. if there is still no optimal answer, phase 1: max t with LMI ⪰ t·I (homogeneous, normalised).
+       t* <= margin: no strictly feasible point in these coordinates -> reported as infeasible
+       (``phase1_t``). Otherwise recentre on the phase-1 point, shrunk onto the linear rows, and
+       solve (and polish) again.
+    The result is the optimal answer, else the last one with a point, else the last one.
+    """
+    tried: list[dict] = []
+
+    def chain(cond: Conditioning) -> dict | None:
+        res = _solve_in(spec, cond, "logdet", margin, solvers)
+        tried.append(res)
+        for _ in range(max_polish):
+            if res["status"] == OPTIMAL or "Q1" not in res:
+                break
+            res = _solve_in(spec, recentred_conditioning(res["Q1"], res["q2"]), "logdet", margin, solvers)
+            tried.append(res)
+        return res if res["status"] == OPTIMAL else None
+
+    best = chain(start)
+    phase1: dict | None = None
+    if best is None:
+        phase1 = _solve_in(spec, start, "margin", margin, solvers)
+        tried.append(phase1)
+        t_star = phase1.get("t")
+        if phase1["status"] == OPTIMAL and t_star is not None and t_star > margin:
+            Q1, q2 = phase1["Q1"], phase1["q2"]
+            rows = spec.rows()
+            k = float(np.max(np.einsum("ij,jk,ik->i", rows, Q1, rows)))  # shrink onto the rows
+            Q1, q2 = Q1 / k, (None if q2 is None else q2 / k)
+            best = chain(recentred_conditioning(Q1, q2, "phase1"))
+    if best is None:
+        with_point = [r for r in tried if "Q1" in r and r is not phase1]
+        best = with_point[-1] if with_point else tried[0]
+    out = dict(best)
+    out["attempts"] = [a for r in tried for a in r["attempts"]]
+    if phase1 is not None:
+        out["phase1_status"] = phase1["status"]
+        out["phase1_t"] = phase1.get("t")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -355,6 +607,10 @@ class Certificate:
 
     semi_axes: ellipsoid semi-axes in physical units (descending), e-space extent: the largest
     |e_i| reached on the ellipsoid [units of e_i].
+    lmi_min_eig: smallest eigenvalue of the LMI re-assembled in numpy in the scaled coordinates
+    (x = e / e_scale) from (Q1, q2) and equilibrated by its diagonal (``equilibrated_min_eig``; > 0
+    exactly when the LMI is positive definite). lmi_min_eig_raw: the same without the equilibration;
+    lmi_min_eig_conditioned: in the coordinates the SDP was solved in (``transform``, ``channel_scale``).
     """
 
     feasible: bool
@@ -384,6 +640,14 @@ class Certificate:
     B_x: np.ndarray | None = field(default=None, repr=False)
     H_x: np.ndarray | None = field(default=None, repr=False)
     weights: Weights | None = field(default=None, repr=False)
+    lmi_min_eig_raw: float = float("nan")
+    lmi_min_eig_conditioned: float = float("nan")
+    transform: np.ndarray | None = field(default=None, repr=False)  # T of the solve (x̃ = T x)
+    channel_scale: np.ndarray | None = field(default=None, repr=False)  # d of the solve (q̂ = d² q2)
+    transform_kind: str = ""
+    spectral_radius: float = float("nan")  # of the linearised closed loop (slope 1 / the LQR loop)
+    condition_number: dict = field(default_factory=dict)
+    phase1_t: float | None = None  # phase-1 max LMI margin, when it ran
 
     @property
     def logdet_P(self) -> float:
@@ -458,6 +722,8 @@ class Certificate:
             "semi_axes": lst(self.semi_axes),
             "extent": lst(self.extent),
             "lmi_min_eig": self.lmi_min_eig,
+            "lmi_min_eig_raw": self.lmi_min_eig_raw,
+            "lmi_min_eig_conditioned": self.lmi_min_eig_conditioned,
             "margin": self.margin,
             "v_bar": lst(self.v_bar),
             "alpha": lst(self.alpha),
@@ -468,6 +734,10 @@ class Certificate:
             "du_scale": lst(self.du_scale),
             "seconds": self.seconds,
             "attempts": self.attempts,
+            "transform": {"kind": self.transform_kind, "T": lst(self.transform), "d": lst(self.channel_scale)},
+            "spectral_radius": self.spectral_radius,
+            "condition_number": dict(self.condition_number),
+            "phase1_t": self.phase1_t,
         }
 
 
@@ -489,42 +759,22 @@ def _ellipsoid_geometry(Q1: np.ndarray, e_scale: np.ndarray) -> tuple[np.ndarray
     return semi, np.sqrt(np.maximum(np.diag(Q_e), 0.0))
 
 
-def _solve_fixed_vbar(
-    sysx: ScaledSystem, W: Weights, v_bar: np.ndarray, margin: float, solvers: Sequence[str]
-) -> dict:
-    """The certificate SDP for fixed v̄ (L = ÑQ): variables Q1 ≻ 0, q2 > 0; max log det Q1."""
+def _nn_spec(sysx: ScaledSystem, W: Weights, v_bar: np.ndarray) -> _Spec:
+    _, lt = transformed_operator(W, v_bar)
     n1 = W[0].shape[0]
-    n_x = sysx.A_x.shape[0]
-    n_u = sysx.B_x.shape[1]
-    Nt, lt = transformed_operator(W, v_bar)
-    n_phi = v_bar.shape[0]
-    Q1 = cp.Variable((n_x, n_x), symmetric=True)
-    q2 = cp.Variable(n_phi)
-    Q2 = cp.diag(q2)
-    L = cp.bmat([[lt.Nt_ux @ Q1, lt.Nt_uw @ Q2], [lt.Nt_vx @ Q1, lt.Nt_vw @ Q2]])
-    M = cp_lmi(sysx.A_x, sysx.B_x, Q1, Q2, L, n_u)
-    W1 = W[0]
-    cons = [
-        M >> margin * np.eye(M.shape[0]),
-        cp.sum(cp.multiply(sysx.H_x @ Q1, sysx.H_x), axis=1) <= 1.0,
-        cp.sum(cp.multiply(W1 @ Q1, W1), axis=1) <= v_bar[:n1] ** 2,
-    ]
-    prob = cp.Problem(cp.Maximize(cp.log_det(Q1)), cons)
-    status, solver, attempts = solve_problem(prob, solvers)
-    out: dict[str, Any] = {"status": status, "solver": solver, "attempts": attempts, "Nt": Nt}
-    if Q1.value is not None and q2.value is not None:
-        Q1v = 0.5 * (Q1.value + Q1.value.T)
-        out["Q1"] = Q1v
-        out["q2"] = np.asarray(q2.value, dtype=np.float64)
-        sign, ld = np.linalg.slogdet(Q1v)
-        out["logdet"] = float(ld) if sign > 0 else float("-inf")
-    return out
+    return _Spec(sysx.A_x, sysx.B_x, sysx.H_x, lt, W[0], v_bar[:n1])
+
+
+def _cond(M: np.ndarray) -> float:
+    s = np.linalg.svd(M, compute_uv=False)
+    return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
 
 
 def _finish(
     kind: str,
     res: dict | None,
     sysx: ScaledSystem,
+    spec: _Spec | None,
     W: Weights | None,
     v_bar: np.ndarray | None,
     scale: float | None,
@@ -533,38 +783,54 @@ def _finish(
     t0: float,
     n_verify: int,
     seed: int,
-    lmi_fn: Any,
+    rho: float,
+    early_reason: str = "",
 ) -> Certificate:
+    """Re-assemble and check the solution ``res`` of ``_solve_conditioned`` (or none: early_reason)."""
     reason = ""
     status = res["status"] if res else "not_solved"
     solver = res["solver"] if res else ""
     Q1 = res.get("Q1") if res else None
     q2 = res.get("q2") if res else None
-    P = lam = semi = extent = None
-    logdet = float("-inf")
-    min_eig = float("nan")
-    A_x = sysx.A_x if kind == "nn" else res.get("A_cl") if res else None
+    cond: Conditioning | None = res.get("cond") if res else None
+    A_x = sysx.A_x if kind == "nn" else (spec.A if spec is not None else None)
     cert = Certificate(
         feasible=False, reason="", status=status, solver=solver, kind=kind, P=None, Q1=None, lam=None,
-        logdet_Q1=logdet, semi_axes=None, extent=None, lmi_min_eig=min_eig, margin=margin,
+        logdet_Q1=float("-inf"), semi_axes=None, extent=None, lmi_min_eig=float("nan"), margin=margin,
         v_bar=v_bar, alpha=None if v_bar is None else sector_alpha(v_bar), vbar_scale=scale,
         verified=False, verify_fraction=0.0, e_scale=sysx.e_scale, du_scale=sysx.du_scale, seconds=0.0,
         attempts=attempts, A_x=A_x, B_x=sysx.B_x, H_x=sysx.H_x, weights=W,
+        transform=None if cond is None else cond.T, channel_scale=None if cond is None else cond.d,
+        transform_kind="" if cond is None else cond.kind, spectral_radius=rho,
+        phase1_t=res.get("phase1_t") if res else None,
     )
     if Q1 is not None:
         eig_q1 = np.linalg.eigvalsh(Q1)
-        if eig_q1[0] <= 0:
-            reason = f"Q1: min eigenvalue {eig_q1[0]:.3g}, must be > 0"
+        Qt = res["Qt"]
+        eig_qt = np.linalg.eigvalsh(Qt)
+        if eig_qt[0] <= 0:
+            reason = f"Q1: min eigenvalue {eig_qt[0]:.3g} (solve coordinates), must be > 0"
         else:
-            P = np.linalg.inv(Q1)
-            P = 0.5 * (P + P.T)
-            lam = None if q2 is None else 1.0 / q2
-            semi, extent = _ellipsoid_geometry(Q1, sysx.e_scale)
-            logdet = float(np.sum(np.log(eig_q1)))
-            min_eig = float(np.linalg.eigvalsh(lmi_fn(Q1, q2))[0])
-        cert.P, cert.Q1, cert.lam, cert.semi_axes, cert.extent = P, Q1, lam, semi, extent
-        cert.logdet_Q1, cert.lmi_min_eig = logdet, min_eig
-    if P is not None:
+            P = cond.T.T @ np.linalg.solve(Qt, cond.T)  # P = Tᵀ Q̃1⁻¹ T
+            cert.P = 0.5 * (P + P.T)
+            cert.Q1 = Q1
+            cert.lam = None if q2 is None else 1.0 / q2
+            cert.semi_axes, cert.extent = _ellipsoid_geometry(Q1, sysx.e_scale)
+            cert.logdet_Q1 = res["logdet"]
+            M = spec.lmi(Q1, q2)
+            cert.lmi_min_eig = equilibrated_min_eig(M)
+            cert.lmi_min_eig_raw = float(np.linalg.eigvalsh(M)[0])
+            cert.lmi_min_eig_conditioned = res.get("lmi_min_eig_conditioned", float("nan"))
+            cert.condition_number = {
+                "Q1": float(eig_q1[-1] / eig_q1[0]) if eig_q1[0] > 0 else float("inf"),
+                "Q1_conditioned": float(eig_qt[-1] / eig_qt[0]),
+                "T": _cond(cond.T),
+                "lmi": _cond(M),
+                "lmi_conditioned": _cond(spec.conditioned(cond).lmi(Qt, res.get("qt"))),
+            }
+            if q2 is not None:
+                cert.condition_number["q2_spread"] = float(np.max(q2) / np.min(q2)) if np.min(q2) > 0 else float("inf")
+    if cert.P is not None:
         rep = cert.verify(n_verify, seed)
         cert.verify_fraction = rep.fraction
         cert.verified = rep.fraction == 1.0
@@ -573,13 +839,19 @@ def _finish(
                 f"verification: {rep.fraction:.4f} of {rep.n_samples} samples pass (box fails "
                 f"{rep.n_fail_box}, sector {rep.n_fail_sector}, decrease {rep.n_fail_decrease}), need 1.0"
             )
-    if status != OPTIMAL:
-        tried = ", ".join(f"{a['solver']} {a['status']}" for a in (res or {}).get("attempts", attempts))
+    if early_reason:
+        reason = early_reason
+    elif status != OPTIMAL:
+        tried = ", ".join(f"{a['solver']} {a['status']}" for a in (res or {}).get("attempts", attempts)[-4:])
         reason = f"solver status: {status} ({tried or 'none'}), need optimal"
-    elif not reason and not min_eig > 0:
-        reason = f"lmi_min_eig: {min_eig:.3g}, must be > 0"
+        pt = res.get("phase1_t") if res else None
+        if res and res.get("phase1_status") == OPTIMAL and pt is not None and pt <= margin:
+            reason = (f"LMI infeasible: phase-1 max margin t* = {pt:.3g} <= margin {margin:.3g} "
+                      f"(no strictly feasible point); last solve {status}")
+    elif not reason and not cert.lmi_min_eig > 0:
+        reason = f"lmi_min_eig: {cert.lmi_min_eig:.3g} (equilibrated), must be > 0"
     cert.reason = reason
-    cert.feasible = not reason and status == OPTIMAL and cert.verified
+    cert.feasible = not reason and status == OPTIMAL and cert.verified and cert.lmi_min_eig > 0
     cert.seconds = time.perf_counter() - t0
     return cert
 
@@ -607,6 +879,13 @@ def solve_certificate(
     log det Q1 falls; default ``DEFAULT_SCALES`` plus one 2^±1/2 step around the best) and keeps
     the largest log det Q1. solvers: tried in order per SDP; in the search the first solver
     covers the grid alone and the others only if it finds nothing.
+
+    Numerics (``Conditioning``): each SDP is solved in conditioned coordinates, the first from the
+    Lyapunov transform of the network's linearisation A_x + B_x W3 W2 W1 (d = 1/v̄), each later
+    one from the previous solution recentred (continuation along the s grid), with the polish and
+    phase-1 fallbacks of ``_solve_conditioned``; ``margin`` applies there (Q̃1 ≈ I, q̂ ≈ 1, so it is
+    relative to the LMI's scale). If the linearisation is not Schur stable no sector argument can
+    certify the network: the result is infeasible with that reason and no SDP is solved.
     """
     t0 = time.perf_counter()
     W, e_scale, du_scale = _split_policy(policy_or_weights)
@@ -620,52 +899,76 @@ def solve_certificate(
     if not margin >= 0:
         raise CertificateError(f"margin: {margin}, expected >= 0")
 
-    def lmi_fn(Nt: np.ndarray) -> Any:
-        def fn(Q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-            L = Nt @ scipy.linalg.block_diag(Q1, np.diag(q2))
-            return lmi_matrix(sysx.A_x, sysx.B_x, Q1, q2, L)
-
-        return fn
-
+    A_lin = sysx.A_x + sysx.B_x @ W[2] @ W[1] @ W[0]  # tanh'(0) = 1: the slope-1 member of the sector
+    rho = spectral_radius(A_lin)
     attempts: list[dict] = []
 
-    def run(vb: np.ndarray, scale: float | None, names: Sequence[str] = solvers) -> dict:
-        res = _solve_fixed_vbar(sysx, W, vb, margin, names)
-        for a in res["attempts"]:
-            attempts.append({**a, "vbar_scale": scale, "logdet_Q1": res.get("logdet")})
-        return res
+    def finish(res: dict | None, spec: _Spec | None, vb: np.ndarray | None, s: float | None, early: str = ""):
+        return _finish("nn", res, sysx, spec, W, vb, s, margin, attempts, t0, n_verify, seed, rho, early)
 
     if v_bar is not None:
         v1 = np.asarray(v_bar, dtype=np.float64)
         if v1.shape != (n1,) or np.any(~np.isfinite(v1)) or np.any(v1 <= 0):
             raise CertificateError(f"v_bar: shape {v1.shape}, expected ({n1},) finite values > 0")
-        vb = np.concatenate([v1, np.maximum(np.abs(W[1]) @ np.tanh(v1), V_BAR_MIN)])
-        res = run(vb, None)
-        return _finish("nn", res, sysx, W, vb, None, margin, attempts, t0, n_verify, seed, lmi_fn(res["Nt"]))
+        vb_fixed = np.concatenate([v1, np.maximum(np.abs(W[1]) @ np.tanh(v1), V_BAR_MIN)])
+    else:
+        vb_fixed = None
+        grid = sorted(DEFAULT_SCALES if scales is None else scales, reverse=True)
+        if not grid or any(not 0.0 < g for g in grid):
+            raise CertificateError(f"scales: {list(grid)}, expected a non-empty list of values > 0")
 
-    grid = sorted(DEFAULT_SCALES if scales is None else scales, reverse=True)
-    if not grid or any(not 0.0 < g for g in grid):
-        raise CertificateError(f"scales: {list(grid)}, expected a non-empty list of values > 0")
-    best: tuple[float, float, dict, np.ndarray] | None = None  # (logdet, scale, res, vb)
-    last: tuple[dict, np.ndarray, float] | None = None
+    if not rho < 1.0:
+        vb = vb_fixed if vb_fixed is not None else vbar_from_scale(W[0], W[1], sysx.x_box, grid[0])
+        return finish(None, None, vb, None if vb_fixed is not None else grid[0], (
+            f"linearisation: spectral radius of A_x + B_x W3 W2 W1 is {rho:.6g} >= 1, the network does not "
+            "stabilise the plant at 0, so no sector bound can certify it (no SDP solved)"))
+
+    def start_for(spec: _Spec, vb: np.ndarray) -> Conditioning:
+        return lyapunov_conditioning(A_lin, spec.rows(), 1.0 / vb)
+
+    def run(vb: np.ndarray, s: float | None, names: Sequence[str], start: Conditioning | None) -> tuple[dict, _Spec]:
+        spec = _nn_spec(sysx, W, vb)
+        res = _solve_conditioned(spec, margin, names, start or start_for(spec, vb))
+        for a in res["attempts"]:
+            attempts.append({**a, "vbar_scale": s, "logdet_Q1": res.get("logdet")})
+        return res, spec
+
+    if vb_fixed is not None:
+        res, spec = run(vb_fixed, None, solvers, None)
+        return finish(res, spec, vb_fixed, None)
+
+    best: tuple[float, float, dict, np.ndarray, _Spec] | None = None  # (logdet, scale, res, vb, spec)
+    last: tuple[dict, np.ndarray, float, _Spec] | None = None
+    warm: dict[float, Conditioning] = {}  # s -> its optimal solution, recentred
+
+    proven_infeasible: set[float] = set()  # phase 1 optimal with t* <= margin: no solver can do better
 
     def consider(s: float, names: Sequence[str], tried: set[float]) -> float:
         nonlocal best, last
         tried.add(s)
+        if s in proven_infeasible:
+            return float("-inf")
         vb = vbar_from_scale(W[0], W[1], sysx.x_box, s)
-        res = run(vb, s, names)
-        last = (res, vb, s)
+        near = min(warm, key=lambda k: abs(np.log(k / s)), default=None)  # continuation
+        res, spec = run(vb, s, names, None if near is None else warm[near])
+        last = (res, vb, s, spec)
+        pt = res.get("phase1_t")
+        if res.get("phase1_status") == OPTIMAL and pt is not None and pt <= margin:
+            proven_infeasible.add(s)
         ld = res.get("logdet", float("-inf")) if res["status"] == OPTIMAL else float("-inf")
+        if res["status"] == OPTIMAL:
+            warm[s] = recentred_conditioning(res["Q1"], res["q2"])
         if best is None or ld > best[0]:
-            best = (ld, s, res, vb)
+            best = (ld, s, res, vb, spec)
         return ld
 
-    # Clarabel alone over the grid (a failed Clarabel solve is usually an infeasible s, where
-    # SCS would only spend a minute saying so); the fallback solvers get the grid only if the
-    # first found nothing.
+    # Clarabel alone over the grid; the fallback solvers get the grid only if the first found nothing.
     passes = [solvers[:1], solvers[1:]] if len(solvers) > 1 else [solvers]
     for names in passes:
+        if proven_infeasible.issuperset(grid):
+            break
         tried: set[float] = set()
+        warm.clear()
         prev = float("-inf")
         for s in grid:
             ld = consider(s, names, tried)
@@ -680,10 +983,10 @@ def solve_certificate(
                         consider(s, names, tried)
             break
     if best is not None and np.isfinite(best[0]):
-        _, s, res, vb = best
+        _, s, res, vb, spec = best
     else:
-        res, vb, s = last
-    return _finish("nn", res, sysx, W, vb, s, margin, attempts, t0, n_verify, seed, lmi_fn(res["Nt"]))
+        res, vb, s, spec = last
+    return finish(res, spec, vb, s)
 
 
 def lqr_certificate(
@@ -698,8 +1001,10 @@ def lqr_certificate(
 ) -> Certificate:
     """Largest invariant ellipsoid in the box for the linear teacher δu = −K e.
 
-    Scaled by the box (x = e / box): A_x = S⁻¹(A_d − B_d K)S, LMI [[Q1, Q1A_xᵀ], [A_xQ1, Q1]] ≻ margin·I,
-    (Q1)_ii <= 1, max log det Q1. box: physical bounds (default the Table I box for n_x = 12).
+    Scaled by the box (x = e / box): A_x = S⁻¹(A_d − B_d K)S, LMI [[Q1, Q1A_xᵀ], [A_xQ1, Q1]] ≻ 0,
+    (Q1)_ii <= 1, max log det Q1. Solved like ``solve_certificate`` in Lyapunov-conditioned
+    coordinates (margin·I there), with the same polish and phase-1 fallbacks.
+    box: physical bounds (default the Table I box for n_x = 12).
     """
     t0 = time.perf_counter()
     A_d = np.asarray(A_d, dtype=np.float64)
@@ -710,23 +1015,18 @@ def lqr_certificate(
         raise CertificateError(f"K: shape {K.shape}, expected ({B_d.shape[1]}, {n_x})")
     if box is None and n_x != N_E:
         raise CertificateError(f"box: None, allowed only for the 12-D error (n_x = {n_x})")
+    if not margin >= 0:
+        raise CertificateError(f"margin: {margin}, expected >= 0")
     box = SAFETY_BOX if box is None else np.asarray(box, dtype=np.float64)
     sysx = scale_system(A_d, B_d, box, np.ones(B_d.shape[1]), None, box)
     A_cl = (A_d - B_d @ K) * box[None, :] / box[:, None]
-    Q1 = cp.Variable((n_x, n_x), symmetric=True)
-    M = cp.bmat([[Q1, (A_cl @ Q1).T], [A_cl @ Q1, Q1]])
-    M = 0.5 * (M + M.T)
-    prob = cp.Problem(cp.Maximize(cp.log_det(Q1)), [M >> margin * np.eye(2 * n_x), cp.diag(Q1) <= 1.0])
-    status, solver, attempts = solve_problem(prob, solvers)
-    res: dict[str, Any] = {"status": status, "solver": solver, "A_cl": A_cl}
-    if Q1.value is not None:
-        res["Q1"] = 0.5 * (Q1.value + Q1.value.T)
-
-    def lmi_fn(Q1v: np.ndarray, _q2: Any) -> np.ndarray:
-        m = np.block([[Q1v, (A_cl @ Q1v).T], [A_cl @ Q1v, Q1v]])
-        return 0.5 * (m + m.T)
-
-    return _finish("linear", res, sysx, None, None, None, margin, attempts, t0, n_verify, seed, lmi_fn)
+    spec = _Spec(A_cl, None, sysx.H_x, None, None, None)
+    rho = spectral_radius(A_cl)
+    if not rho < 1.0:
+        return _finish("linear", None, sysx, spec, None, None, None, margin, [], t0, n_verify, seed, rho, (
+            f"closed loop: spectral radius of A_d − B_d K is {rho:.6g} >= 1, no invariant ellipsoid (no SDP solved)"))
+    res = _solve_conditioned(spec, margin, solvers, lyapunov_conditioning(A_cl, spec.rows()))
+    return _finish("linear", res, sysx, spec, None, None, None, margin, res["attempts"], t0, n_verify, seed, rho)
 
 
 # ---------------------------------------------------------------------------------------------
