@@ -159,6 +159,8 @@ class ControllerMemory:
     payload_acc: PayloadAccumulator = field(default_factory=PayloadAccumulator)
     payload_window: bool = False
     payload_log: list[dict] = field(default_factory=list)
+    four_leg_request: str | None = None  # why a fault rule asked for four legs (honoured next tick)
+    four_leg_only: bool = False  # asked once: no further two-leg phase
 
 
 def _load_networks(cfg: ControllerConfig) -> dict[str, DuPolicy]:
@@ -214,6 +216,65 @@ class Controller:
         if mode != self.mem.mode or not self.mem.mode_log:
             self.mem.mode = mode
             self.mem.mode_log.append((self.mem.t, mode.value, why))
+
+    def request_four_leg(self, why: str) -> None:
+        """Ask the sequencer to go back to four legs at its next tick and stay there (a link
+        fault rule, :mod:`controller.faults`): the balance schedule lowers lifted feet now
+        (LIFT/HOLD → LOWER from the current swing targets), skips a pending lift (SHIFT/UNLOAD →
+        SETTLE) and balances no further pair (SETTLE → DONE); the gait over footholds goes to
+        FAULT (STAND on all four feet). No effect in DAMP or with the stand policy."""
+        self.mem.four_leg_request = why
+
+    def request_damp(self, why: str) -> None:
+        """Switch to DAMP now; it stays (a link fault rule: a very long loss)."""
+        self._switch(Mode.DAMP, why)
+
+    def _four_leg_fallback(self, s, ev: ScheduleEvents):  # type: ignore[no-untyped-def]
+        """The sequencer state after a pending :meth:`request_four_leg` (else ``s``)."""
+        mem = self.mem
+        why = mem.four_leg_request
+        mem.four_leg_request = None
+        if why is None and not mem.four_leg_only:
+            return s
+        t = mem.t
+        if self.cfg.gait is not None:
+            mem.four_leg_only = True
+            if why is None:
+                return s
+            new = self._seq_fault(s, t, f"four legs asked: {why}")
+        else:
+            from dataclasses import replace as _replace  # noqa: PLC0415
+
+            scfg = self.cfg.schedule
+            mem.four_leg_only = True
+            new = s
+            if why is not None and s.phase in (Phase.LIFT, Phase.HOLD) and s.lift_base is not None:
+                assert s.up_base is not None and s.lift_world is not None
+                lift = 1.0 if s.phase == Phase.HOLD else sched.smoothstep((t - s.t0) / scfg.lift_s)
+                target_base = s.lift_base + lift * scfg.lift_height_m * s.up_base
+                new = _replace(
+                    s,
+                    phase=Phase.LOWER,
+                    t0=t,
+                    lower_from_world=np.array([ev.to_world(p) for p in target_base]),
+                    touchdown_world=s.lift_world.copy(),
+                    why=f"four legs asked: {why}",
+                )
+            elif why is not None and s.phase in (Phase.SHIFT, Phase.UNLOAD):
+                new = _replace(
+                    s,
+                    phase=Phase.SETTLE,
+                    t0=t,
+                    pair_index=len(scfg.pairs),
+                    com_anchor_xy=np.array(ev.p_com_xy[:2]),
+                    reload=None,
+                    why=f"four legs asked: {why}",
+                )
+            elif s.phase == Phase.SETTLE and s.pair_index < len(scfg.pairs):
+                new = _replace(s, pair_index=len(scfg.pairs))  # settle, then DONE: no further pair
+        if new.phase != s.phase:
+            mem.phase_log.append((t, new.phase.value, new.why))
+        return new
 
     def mode_history(self) -> list[dict]:
         return [{"t": t, "mode": m, "why": w} for t, m, w in self.mem.mode_log]
@@ -364,6 +425,7 @@ class Controller:
         if mem.schedule is None:
             mem.phase_log.append((t, s_old.phase.value, s_old.why))
         ev = self._events(est, ms, p_com, st.foot_force)
+        s_old = self._four_leg_fallback(s_old, ev)
         s_new = self._seq_advance(s_old, ev)
         if mem.payload_window and s_new.phase != s_old.phase:
             self._finish_payload_window(ms)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import json
 import signal
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,10 +22,11 @@ from go2.constants import TICK_UNIT_S
 from go2.mcaplog import McapLog
 from go2.procinfo import peak_rss_mb
 from go2.scenario import Scenario, scenario_to_dict
-from go2.transport import ControllerLink, FaultConfig, FaultyLink, LinkConfig
+from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultConfig, FaultyLink, LinkConfig
 
 from .collect import CollectConfig
-from .core import Controller, ControllerConfig
+from .core import Controller, ControllerConfig, Mode
+from .faults import FaultRules, FaultRulesConfig
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,42 @@ class ControllerOptions:
     idle_exit_s: float = 2.0  # [s wall] exit when states stop coming after they came
     faults_on_receive: bool = True  # apply the scenario's faults to received states
     collect: CollectConfig | None = None  # teacher data collection (policy vbl): /dataset/* topics
+    fault_rules: FaultRulesConfig = field(default_factory=FaultRulesConfig)  # lost/damped states (/fault)
+
+
+#: Non-hold /fault decisions kept in controller_summary.json (all are counted and logged).
+FAULT_LOG_MAX = 200
+
+
+class _ArrivalClockLink(ControllerLink):
+    """The controller's link, noting the simulated time of each state as it arrives (its header
+    tick, read before any injected fault): the clock of the receive-side fault injector. The
+    controller's own time stops while states are lost, so an outage or a delay measured on it
+    would never end; the simulator's time, as the arriving states tell it, goes on."""
+
+    def __init__(self, cfg: LinkConfig) -> None:
+        super().__init__(cfg)
+        self.arrival_t = 0.0  # [s] simulated time of the newest state that arrived
+        self.arrival_wall: float | None = None  # [s] time.monotonic() of the newest message that arrived
+
+    def _note(self, payload: bytes | None) -> None:
+        if payload is not None:
+            self.arrival_wall = time.monotonic()
+        if payload is not None and len(payload) >= 16:
+            can_id, tick = struct.unpack_from("<I", payload, 0)[0], struct.unpack_from("<I", payload, 12)[0]
+            if can_id == CAN_ID_STATE_HEADER:
+                self.arrival_t = tick * TICK_UNIT_S
+
+    def _recv(self, timeout_s: float) -> bytes | None:
+        got = super()._recv(timeout_s)
+        self._note(got)
+        return got
+
+    def _drain(self) -> list[bytes]:
+        out = super()._drain()
+        for p in out:
+            self._note(p)
+        return out
 
 
 #: The certified networks shipped with the package (one per pair: lfrh.npz, rflh.npz).
@@ -78,7 +116,7 @@ def run_controller(opts: ControllerOptions) -> dict:
             metadata["collect_pair"] = opts.collect.pair
             metadata["collect"] = json.dumps(opts.collect.to_dict())
         log = McapLog(Path(opts.out_dir) / "run.mcap", metadata=metadata)
-    link = ControllerLink(opts.link)
+    link = _ArrivalClockLink(opts.link)
     f = sc.faults
     rx_link = (
         FaultyLink(
@@ -92,11 +130,13 @@ def run_controller(opts: ControllerOptions) -> dict:
                 outage_at_s=f.outage_at_s,
                 seed=sc.seed + 2,
             ),
-            clock=lambda: ctrl.t,
+            clock=lambda: link.arrival_t,
         )
         if opts.faults_on_receive
         else link
     )
+    rules = FaultRules(opts.fault_rules)
+    fault_log: list[dict] = []
     seq = -1  # the first command has seq 0: a restarted controller is always recognised as one
     ticks = 0
     latencies_us: list[float] = []
@@ -107,13 +147,17 @@ def run_controller(opts: ControllerOptions) -> dict:
     reason = "duration"
     try:
         while not stop.flag:
-            payload = rx_link.recv_state(0.05)
+            # Faults start with the run: until the first command is sent the states (the
+            # simulator's first one, republished at t = 0) come straight from the link.
+            payload = (rx_link if seq >= 0 else link).recv_state(0.05)
             now = time.monotonic()
             if payload is None:
                 if last_state_wall is None and now - t_start > opts.connect_timeout_s:
                     reason = "no_simulator"
                     break
-                if last_state_wall is not None and now - last_state_wall > opts.idle_exit_s:
+                # States that arrive but are lost to injected faults (an outage) keep the stream alive.
+                last_heard = max(last_state_wall or 0.0, link.arrival_wall or 0.0)
+                if last_state_wall is not None and now - last_heard > opts.idle_exit_s:
                     reason = "state_stream_ended"
                     break
                 continue
@@ -123,7 +167,26 @@ def run_controller(opts: ControllerOptions) -> dict:
                 continue
             last_state_wall = now
             footholds = link.latest_footholds()
+            mode_before = ctrl.mem.mode
+            decisions = []
+            d = rules.observe(msg.tick, msg.flags, sum(rx.counts.values()), mode_before.value)
+            if d is not None:
+                decisions.append(d)
+                if d.rule == "four_leg":
+                    ctrl.request_four_leg(d.why)
+                elif d.rule == "damp":
+                    ctrl.request_damp(d.why)
             jc, info = ctrl.step(msg, footholds)
+            if ctrl.mem.mode == Mode.DAMP and mode_before != Mode.DAMP and ctrl.mem.mode_log:
+                d = rules.fall(ctrl.t, ctrl.mem.mode_log[-1][2], mode_before.value)
+                if d is not None:
+                    decisions.append(d)
+            for d in decisions:
+                rec = d.to_log()
+                if d.rule != "hold" and len(fault_log) < FAULT_LOG_MAX:
+                    fault_log.append(rec)
+                if log is not None:
+                    log.write("/fault", msg.tick * TICK_UNIT_S, rec)
             if footholds is not None and footholds != last_footholds and log is not None:
                 log.write("/footholds", msg.tick * TICK_UNIT_S, {"raw": footholds.decode()})
                 last_footholds = footholds
@@ -196,6 +259,8 @@ def run_controller(opts: ControllerOptions) -> dict:
         "states_accepted": rx.accepted,
         "faults_injected": dict(getattr(rx_link, "counters", {})),
         "modes": ctrl.mode_history(),
+        "fault_rules": rules.summary(),
+        "fault_log": fault_log,
         "peak_rss_mb": peak_rss_mb(),
     }
     if ctrl.collector is not None:

@@ -131,7 +131,9 @@ def run_sim(opts: SimOptions) -> SimResult:
         t_connect = time.monotonic()
         started = False
         while not started and not stop.flag:
-            payload = faulty.recv_command(FIRST_STATE_REPEAT_S)
+            # Faults start with the run: the first command comes straight from the link (a delay
+            # measured in simulated time would never end while the simulator waits at t = 0).
+            payload = link.recv_command(FIRST_STATE_REPEAT_S)
             if payload is None:
                 if time.monotonic() - t_connect > opts.connect_timeout_s:
                     reason = "no_controller"

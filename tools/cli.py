@@ -293,6 +293,12 @@ def run(
     out: Annotated[
         Path | None, typer.Option("--out", help="Output folder; default runs/<scenario>-<policy>-<time>.")
     ] = None,
+    lockstep_timeout: Annotated[
+        float | None,
+        typer.Option(
+            "--lockstep-timeout", help="Simulator's wall time to wait for the answering command in lockstep [s]."
+        ),
+    ] = None,
     json_: JsonOpt = False,
 ) -> None:
     """Launch simulator and controller as two OS processes, supervise them, write logs and report.json."""
@@ -303,11 +309,21 @@ def run(
     _check_choice("--transport", transport, ("zenoh", "can"))
     if duration is not None and duration <= 0:
         _fail(f"--duration: {duration} must be > 0 s")
+    if lockstep_timeout is not None and lockstep_timeout <= 0:
+        _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
     sc = _load_scenario(scenario, set_, seed)
     from tools.run import RunOptions, launch
 
     report, rc = launch(
-        RunOptions(scenario=sc, policy=policy, clock=clock, transport=transport, duration_s=duration, out_dir=out),
+        RunOptions(
+            scenario=sc,
+            policy=policy,
+            clock=clock,
+            transport=transport,
+            duration_s=duration,
+            out_dir=out,
+            lockstep_timeout_s=lockstep_timeout,
+        ),
         echo=None if json_ else typer.echo,
     )
     if json_:

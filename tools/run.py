@@ -35,6 +35,7 @@ class RunOptions:
     endpoint: str | None = None  # default: a free loopback port, so runs never collide
     can_channel: str | None = None
     extra_controller_args: tuple[str, ...] = ()
+    lockstep_timeout_s: float | None = None  # [s wall] sim's --lockstep-timeout; None: the sim's default
 
 
 def free_tcp_endpoint() -> str:
@@ -85,6 +86,8 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
         common += ["--endpoint", endpoint, "--can-channel", opts.can_channel or free_multicast_channel()]
     py = [sys.executable, "-m", "tools.cli"]
     sim_cmd = py + ["sim", "--clock", opts.clock, "--json"] + common
+    if opts.lockstep_timeout_s is not None:
+        sim_cmd += ["--lockstep-timeout", str(opts.lockstep_timeout_s)]
     ctl_cmd = py + ["controller", "--policy", opts.policy, "--json"] + common + list(opts.extra_controller_args)
     env = dict(os.environ)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
