@@ -33,7 +33,7 @@ class BenchConfig:
 
     @property
     def realtime_s(self) -> float:
-        return 6.0 if self.quick else 60.0
+        return 3.0 if self.quick else 60.0
 
     @property
     def rtt_n(self) -> int:

@@ -285,8 +285,12 @@ def run(
     seed: SeedOpt = None,
     policy: Annotated[
         str,
-        typer.Option("--policy", help="stand (joint PD home pose), vbl (VBL-QP teacher), nn (certified networks)."),
-    ] = "stand",
+        typer.Option(
+            "--policy",
+            help="nn (the shipped certified networks on two legs, VBL-QP on four), vbl (VBL-QP teacher "
+            "throughout), stand (joint PD to the home pose).",
+        ),
+    ] = "nn",
     clock: ClockOpt = "lockstep",
     transport: TransportOpt = "zenoh",
     duration: DurationOpt = None,

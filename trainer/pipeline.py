@@ -395,11 +395,19 @@ def certify(model_path: str | Path, n_verify: int = 4000) -> dict[str, Any]:
     if scales is not None and (not isinstance(scales, list) or not all(isinstance(s, int | float) and s > 0
                                                                        for s in scales)):
         raise TrainError(f"model {str(path)!r}: meta.certify.vbar_scales is {scales!r}, expected a list of numbers > 0")
-    report, _, _ = certificate_report(
-        policy, A, B, A_z, B_z, u_d, scales,
-        float(spec.get("margin", defaults.margin)), tuple(spec.get("solvers", defaults.solvers)),
-        n_verify, int(spec.get("seed", 0)),
-    )
+    margin = float(spec.get("margin", defaults.margin))
+    solvers = tuple(spec.get("solvers", defaults.solvers))
+    report, _, _ = certificate_report(policy, A, B, A_z, B_z, u_d, scales, margin, solvers, n_verify,
+                                      int(spec.get("seed", 0)))
+    report["vbar_search"] = "scales recorded by train" if scales is not None else "default grid search"
+    if scales is not None and not report["feasible"]:
+        # The recorded v-bar scales (those ADMM trained at) admit no certificate: search the full grid.
+        # The sector scale is a parameter of the certificate, not of the network, so this is the same
+        # question asked more widely; the output says which search answered.
+        first_reason = report.get("reason")
+        report, _, _ = certificate_report(policy, A, B, A_z, B_z, u_d, None, margin, solvers, n_verify,
+                                          int(spec.get("seed", 0)))
+        report["vbar_search"] = f"default grid search (the recorded scales {scales} gave: {first_reason})"
     s_ld = stored.get("logdet_Q1")
     r_ld = report["logdet_Q1"]
     report["matches_stored"] = {

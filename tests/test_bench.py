@@ -1,0 +1,51 @@
+"""`ultraslow bench --quick` runs and prints every key of the performance issue (not that it is fast)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+KEYS = [
+    "sim_rtf",
+    "stack_lockstep_rtf_vbl",
+    "stack_lockstep_rtf_nn",
+    "tick_latency_us_p50",
+    "tick_latency_us_p99",
+    "nn_step_us",
+    "vbl_qp_step_us",
+    "nn_vs_qp_speedup",
+    "vbl_qp_cached_step_us",
+    "nn_vs_qp_cached_speedup",
+    "realtime_deadline_miss_rate",
+    "zenoh_rtt_us_p50",
+    "zenoh_rtt_us_p99",
+    "can_rtt_us_p50",
+    "can_rtt_us_p99",
+    "phase2_macro_iter_s",
+    "certify_s",
+    "controller_rss_mb",
+    "sim_rss_mb",
+]
+
+
+def test_quick_bench_prints_every_key() -> None:
+    res = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "bench", "--quick", "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    out = json.loads(res.stdout)
+    missing = [k for k in KEYS if k not in out]
+    assert not missing, missing
+    for k in KEYS:
+        assert isinstance(out[k], int | float) and math.isfinite(out[k]) and out[k] >= 0, (k, out[k])
+    assert out["quick"] is True
+    # Every figure says how it was measured.
+    assert any(k.startswith("_") and "how" in v for k, v in out.items() if isinstance(v, dict))
