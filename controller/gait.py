@@ -9,7 +9,9 @@ Forward motion from equilibrium poses only. Per step::
     → HOLD (TWO_LEG_<pair>, hold_s: the lifted feet travel to above their footholds in the first
       ``transfer_frac`` of it and wait there for the rest)
     → LOWER (TWO_LEG_<pair>: down onto the footholds, slowly at the end, until each foot's
-      touchdown is seen in its measured force)
+      touchdown is seen in its measured force: above touchdown_force_n, or low-passed above
+      touchdown_light_n, since a foot pressing on its foothold tilts a two-leg body about the
+      support diagonal rather than loading itself)
     → SETTLE (the landed feet's forces ramp back over reload_s) → next step
 
 after STAND_UP (STAND, stand_s) at the start, and FAULT (the fallback STAND) on a touchdown
@@ -391,7 +393,8 @@ def choose_foothold(
     R: np.ndarray,
     exclude: set[int],
 ) -> tuple[Peg | None, str]:
-    """The reachable foothold closest to a lifted foot's nominal target, or (None, why).
+    """The reachable foothold closest to a lifted foot's nominal target, or (None, why) with a
+    reason that stays the same while the situation does (it is logged when it changes).
 
     nominal_xy (2,) [m, world]; p_base_plan (3,) [m] and R (3, 3): the planned body pose;
     exclude: ids of footholds under other feet (or taken by the other lifted foot).
@@ -404,10 +407,7 @@ def choose_foothold(
         if dist <= cfg.capture_m:
             cands.append((dist, p))
     if not cands:
-        return None, (
-            f"{LEGS[leg]}: no foothold within {cfg.capture_m:g} m of its nominal target "
-            f"({float(nominal_xy[0]):.3f}, {float(nominal_xy[1]):.3f})"
-        )
+        return None, f"{LEGS[leg]}: no foothold within {cfg.capture_m:g} m of its nominal target"
     cands.sort(key=lambda c: c[0])
     why = ""
     h = cfg.schedule.lift_height_m
@@ -418,7 +418,9 @@ def choose_foothold(
         )
         if not why:
             return p, ""
-    return None, f"{LEGS[leg]}: foothold {cands[-1][1].id} not reachable ({why})"
+    ids = ", ".join(str(p.id) for _, p in cands)
+    kind = "beyond the leg length" if why.startswith("hip-to-foot") else "outside the joint ranges or reach"
+    return None, f"{LEGS[leg]}: foothold {ids} not reachable at the planned body pose ({kind})"
 
 
 def plan_step(cfg: GaitConfig, s: GaitState, ev: ScheduleEvents, pegs: tuple[Peg, ...]) -> StepPlan | str:
