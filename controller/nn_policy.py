@@ -235,7 +235,8 @@ def load_model(
     except FileNotFoundError:
         raise ModelError(f"{path}: no such model file") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise ModelError(f"{path}: not a readable .npz model file ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+        why = f"{path}: not a readable .npz model file ({type(exc).__name__}: {exc})"
+        raise ModelError(why.splitlines()[0]) from None
     try:
         arrays, raw = _read_arrays(npz, path, shapes)
     except ModelError:

@@ -305,6 +305,13 @@ class Go2Sim:
         R = d.xmat[b].reshape(3, 3)
         angvel_body = R.T @ self._vel6[:3]
         feet_pos = [d.geom_xpos[g].tolist() for g in idx.foot_geom]
+        # Velocity of each foot sphere's lowest material point (world): what slips on the ground.
+        # The centre also moves when the sphere rolls; the contact point's material does not.
+        slip_vel = []
+        for g in idx.foot_geom:
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_GEOM, int(g), self._vel6, 0)
+            w, v = self._vel6[:3], self._vel6[3:]
+            slip_vel.append((v + np.cross(w, (0.0, 0.0, -float(m.geom_size[g, 0])))).tolist())
         contact = [False] * 4
         nonfoot = False
         for i in range(d.ncon):
@@ -328,6 +335,7 @@ class Go2Sim:
             "base_angvel": angvel_body.tolist(),
             "com_pos": d.subtree_com[b].tolist(),
             "feet_pos": feet_pos,
+            "feet_slip_vel": slip_vel,
             "feet_contact": contact,
             "nonfoot_contact": nonfoot,
             "damping": self.damping,

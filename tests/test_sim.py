@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -11,9 +12,7 @@ from go2.scenario import load_scenario
 from sim_server.sim import WATCHDOG_KD, Go2Sim
 
 
-def _cmd(
-    seq: int, ack: int, kp: float = 60.0, kd: float = 2.0, t_ff: np.ndarray | None = None
-) -> wire.Command:
+def _cmd(seq: int, ack: int, kp: float = 60.0, kd: float = 2.0, t_ff: np.ndarray | None = None) -> wire.Command:
     z = np.zeros(N_MOTORS)
     return wire.Command(
         seq=seq,
@@ -85,10 +84,24 @@ def test_sensor_readings_match_truth_without_noise() -> None:
     assert not tr["nonfoot_contact"]
 
 
+def test_contact_point_slip_velocity_is_zero_standing_and_not_when_pushed_to_slide() -> None:
+    sim = Go2Sim(load_scenario("flat", ["sensor_noise=none"]))
+    _stand(sim, 1.0)
+    assert max(np.linalg.norm(v) for v in sim.truth()["feet_slip_vel"]) < 2e-3  # [m/s]
+    sim.data.xfrc_applied[sim.idx.base_body, :3] = (0.0, 0.9 * 15.2 * 9.81, 0.0)  # beyond friction
+    z = np.zeros(N_MOTORS)
+    for _ in range(50):
+        st = sim.state()
+        sim.apply_command(
+            wire.Command(sim.seq + 1, st.seq, HOME_Q.copy(), z, np.full(N_MOTORS, 60.0), np.full(N_MOTORS, 2.0), z)
+        )
+        mujoco.mj_step(sim.model, sim.data, nstep=10)
+        sim.tick += 1
+    assert max(abs(v[1]) for v in sim.truth()["feet_slip_vel"]) > 0.05
+
+
 def test_push_moves_the_base() -> None:
-    sc = load_scenario(
-        "flat", ["sensor_noise=none", "pushes=[{t_s: 0.5, force_n: [0, 60, 0], duration_s: 0.1}]"]
-    )
+    sc = load_scenario("flat", ["sensor_noise=none", "pushes=[{t_s: 0.5, force_n: [0, 60, 0], duration_s: 0.1}]"])
     sim = Go2Sim(sc)
     _stand(sim, 0.5)
     y0 = sim.truth()["base_pos"][1]

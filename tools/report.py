@@ -40,6 +40,8 @@ def load_truth(run_dir: Path) -> dict[str, np.ndarray]:
         "com_pos": np.array([m["com_pos"] for _, m in msgs]),
         "feet_pos": np.array([m["feet_pos"] for _, m in msgs]),
         "feet_contact": np.array([m["feet_contact"] for _, m in msgs], dtype=bool),
+        "feet_slip_vel": np.array([m.get("feet_slip_vel", [[0.0] * 3] * 4) for _, m in msgs]),
+        "has_slip_vel": np.array(all("feet_slip_vel" in m for _, m in msgs)),
         "nonfoot": np.array([m.get("nonfoot_contact", False) for _, m in msgs], dtype=bool),
     }
 
@@ -198,7 +200,14 @@ def controller_metrics(run_dir: Path, tr: dict[str, np.ndarray], plots: bool = T
         out["com_max_hold_m"] = float(np.max(err[in_hold])) if np.any(in_hold) else float("nan")
         out["switch_error_max_m"] = M.switch_error_max(t_ref, err, modes.switches())
         support = np.array([m["support"] for _, m in ref], dtype=bool)
-        out["support_slip_max_m"], _ = M.support_slip_max(tr["t"], tr["feet_pos"], t_ref, support)
+        if bool(tr["has_slip_vel"]):
+            # Slip of the contact material point (rolling of the foot sphere excluded).
+            dt = np.gradient(tr["t"])[:, None, None]
+            slip_disp = np.cumsum(tr["feet_slip_vel"] * dt, axis=0)
+            out["support_slip_max_m"], _ = M.support_slip_max(tr["t"], slip_disp, t_ref, support)
+            out["support_centre_drift_max_m"], _ = M.support_slip_max(tr["t"], tr["feet_pos"], t_ref, support)
+        else:  # logs from before feet_slip_vel: the sphere centre's drift (includes rolling)
+            out["support_slip_max_m"], _ = M.support_slip_max(tr["t"], tr["feet_pos"], t_ref, support)
         i0 = M.align(tr["t"], t_ref[:1])[0]
         out["distance_m"] = float(tr["com_pos"][-1, 0] - tr["com_pos"][i0, 0])
         if plots:
