@@ -143,6 +143,7 @@ def run_controller(opts: ControllerOptions) -> dict:
     overruns = 0
     last_state_wall: float | None = None
     last_footholds: bytes | None = None
+    states_skipped = 0  # stale states skipped because a newer one was already waiting
     t_start = time.monotonic()
     reason = "duration"
     try:
@@ -163,6 +164,15 @@ def run_controller(opts: ControllerOptions) -> dict:
                 continue
             t_recv = time.perf_counter()
             msg = rx.accept(payload)
+            # A controller that fell behind answers the newest state, not a backlog: states already
+            # waiting are accepted in order (seq tracking, drop counts) and all but the newest skipped.
+            # In lockstep nothing waits (the simulator waits for the answer), so this never changes it.
+            for later in (rx_link if seq >= 0 else link).drain_states():
+                newer = rx.accept(later)
+                if isinstance(newer, wire.State):
+                    if isinstance(msg, wire.State):
+                        states_skipped += 1
+                    msg, payload = newer, later
             if not isinstance(msg, wire.State):
                 continue
             last_state_wall = now
@@ -257,6 +267,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         "tick_overruns": overruns,
         "frames_dropped": dict(rx.counts),
         "states_accepted": rx.accepted,
+        "states_skipped_stale": states_skipped,
         "faults_injected": dict(getattr(rx_link, "counters", {})),
         "modes": ctrl.mode_history(),
         "fault_rules": rules.summary(),
