@@ -173,6 +173,7 @@ def run_sim(opts: SimOptions) -> SimResult:
             "watchdog_ticks": c.watchdog_ticks,
             "watchdog_events": c.watchdog_events,
             "deadline_misses": c.deadline_misses,
+            "realtime_overruns": c.overruns,
             "commands_accepted": rx.accepted,
             "controller_restarts": rx.restarts,
         },
@@ -213,6 +214,13 @@ def _realtime_loop(sim, link, rx, publish, state, duration, stop) -> wire.State:
     while sim.t < duration - 1e-9 and not stop.flag:
         k += 1
         target = t0 + k * CONTROL_DT
+        if time.perf_counter() > target + CONTROL_DT:
+            # More than a period late (the simulator itself stalled): do not run catch-up ticks back
+            # to back — they would leave the controller no time and count as its misses. Re-anchor
+            # the clock instead, as a real-time loop drops frames; the lost time shows in the rtf.
+            sim.counters.overruns += 1
+            t0 = time.perf_counter() - k * CONTROL_DT + CONTROL_DT
+            target = t0 + k * CONTROL_DT
         # Sleep most of the way, then spin: time.sleep overshoots by ~50-100 µs.
         while True:
             now = time.perf_counter()

@@ -57,6 +57,7 @@ class SimCounters:
     watchdog_ticks: int = 0
     watchdog_events: int = 0
     deadline_misses: int = 0
+    overruns: int = 0  # realtime: periods the simulator itself was more than one period late
     ticks: int = 0
     drops: dict[str, int] = field(default_factory=dict)
 

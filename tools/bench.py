@@ -329,19 +329,30 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
         ds.nominal.A_d, ds.nominal.B_d, x, y, ds.x_val, ds.y_val, w, acfg, e_scale=ds.e_scale, du_scale=ds.du_scale
     )
     per_iter = [float(row["seconds"]) for row in res.log]
-    from controller.nn_policy import TanhPolicy
+    # certify_s: the certificate of the shipped rflh network (the one a user re-derives), at the v-bar
+    # scale grid that `ultraslow certify` settles on for it, so the figure is one real SDP search.
+    from controller.nn_policy import TanhPolicy, load_model
 
-    pol = TanhPolicy(*res.weights, e_scale=ds.e_scale, du_scale=ds.du_scale)
+    shipped = SHIPPED_MODELS / "rflh.npz"
+    if shipped.is_file():
+        pol, _c, meta = load_model(shipped)
+        nm = meta["nominal_model"]
+        A_d, B_d = np.asarray(nm["A_d"]).reshape(12, 12), np.asarray(nm["B_d"]).reshape(12, 6)
+        what = "the shipped rflh network"
+    else:
+        pol = TanhPolicy(*res.weights, e_scale=ds.e_scale, du_scale=ds.du_scale)
+        A_d, B_d = ds.nominal.A_d, ds.nominal.B_d
+        what = "the bench's own 2-iteration network"
     t0 = time.perf_counter()
-    cert = solve_certificate(ds.nominal.A_d, ds.nominal.B_d, pol, scales=(0.125,), n_verify=1000)
+    cert = solve_certificate(A_d, B_d, pol, scales=(0.0055, 0.0028, 0.0014), n_verify=1000)
     certify_s = time.perf_counter() - t0
     return {
         "phase2_macro_iter_s": float(np.median(per_iter)) if per_iter else float("nan"),
         "certify_s": certify_s,
         "_trainer": {
             "how": f"{n} samples of a teacher collect log, 10 Adam epochs per macro-iteration, 2 macro-iterations "
-            "(median of their seconds, Adam + (Q, L) SDP); certify = one solve_certificate at a fixed v-bar "
-            f"scale incl. verification; certificate feasible: {cert.feasible} ({cert.reason or cert.status})",
+            f"(median of their seconds, Adam + (Q, L) SDP); certify = solve_certificate of {what} over v-bar "
+            f"scales 0.0055/0.0028/0.0014 incl. verification; feasible: {cert.feasible} ({cert.reason or cert.status})",
             "target": "<= 5 s (paper: ~20 s in MATLAB)",
         },
     }
