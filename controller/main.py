@@ -22,7 +22,7 @@ from go2.constants import TICK_UNIT_S
 from go2.mcaplog import McapLog
 from go2.procinfo import peak_rss_mb
 from go2.scenario import Scenario, scenario_to_dict
-from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultConfig, FaultyLink, LinkConfig
+from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkConfig, fault_config_for
 
 from .collect import CollectConfig
 from .core import Controller, ControllerConfig, Mode
@@ -117,19 +117,10 @@ def run_controller(opts: ControllerOptions) -> dict:
             metadata["collect"] = json.dumps(opts.collect.to_dict())
         log = McapLog(Path(opts.out_dir) / "run.mcap", metadata=metadata)
     link = _ArrivalClockLink(opts.link)
-    f = sc.faults
     rx_link = (
         FaultyLink(
             link,
-            FaultConfig(
-                drop_rate=f.drop_rate,
-                corrupt_rate=f.corrupt_rate,
-                latency_ms=f.latency_ms,
-                jitter_ms=f.jitter_ms,
-                outage_ms=f.outage_ms,
-                outage_at_s=f.outage_at_s,
-                seed=sc.seed + 2,
-            ),
+            fault_config_for(sc.faults, seed=sc.seed + 2),
             clock=lambda: link.arrival_t,
         )
         if opts.faults_on_receive

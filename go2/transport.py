@@ -848,6 +848,19 @@ class FaultConfig:
             raise TransportError(f"FaultConfig.seed={self.seed!r}: allowed an integer")
 
 
+def fault_config_for(faults: Any, seed: int) -> FaultConfig:
+    """The transport's FaultConfig from a scenario's ``faults`` section (go2.scenario.Faults)."""
+    return FaultConfig(
+        drop_rate=faults.drop_rate,
+        corrupt_rate=faults.corrupt_rate,
+        latency_ms=faults.latency_ms,
+        jitter_ms=faults.jitter_ms,
+        outage_ms=faults.outage_ms,
+        outage_at_s=faults.outage_at_s,
+        seed=seed,
+    )
+
+
 class FaultInjector:
     """Pure core of :class:`FaultyLink`: decides each message's fate and holds delayed ones.
 

@@ -22,7 +22,7 @@ from go2.constants import CONTROL_DT
 from go2.mcaplog import McapLog
 from go2.procinfo import peak_rss_mb
 from go2.scenario import Scenario, scenario_to_dict
-from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink
+from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink, fault_config_for
 from sim_server.sim import Go2Sim
 
 FIRST_STATE_REPEAT_S = 0.1
@@ -74,16 +74,7 @@ class _Stop:
 
 
 def _fault_config(sc: Scenario) -> FaultConfig:
-    f = sc.faults
-    return FaultConfig(
-        drop_rate=f.drop_rate,
-        corrupt_rate=f.corrupt_rate,
-        latency_ms=f.latency_ms,
-        jitter_ms=f.jitter_ms,
-        outage_ms=f.outage_ms,
-        outage_at_s=f.outage_at_s,
-        seed=sc.seed + 1,
-    )
+    return fault_config_for(sc.faults, seed=sc.seed + 1)
 
 
 def run_sim(opts: SimOptions) -> SimResult:
