@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import base64
 import json
-import signal
 import struct
 import time
 from dataclasses import dataclass, field
@@ -20,7 +19,7 @@ import numpy as np
 from go2 import wire
 from go2.constants import TICK_UNIT_S
 from go2.mcaplog import McapLog
-from go2.procinfo import peak_rss_mb
+from go2.procinfo import StopOnSignals, peak_rss_mb
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkConfig, fault_config_for
 
@@ -83,14 +82,6 @@ class _ArrivalClockLink(ControllerLink):
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parent / "models"
 
 
-class _Stop:
-    def __init__(self) -> None:
-        self.flag = False
-
-    def __call__(self, signum: int, frame: object) -> None:
-        self.flag = True
-
-
 def _arr(a: np.ndarray) -> list[float]:
     return [round(float(x), 6) for x in a]
 
@@ -106,9 +97,7 @@ def run_controller(opts: ControllerOptions) -> dict:
     else:
         ctrl = Controller(ControllerConfig.for_scenario(sc, opts.policy, models_dir=models_dir))
     rx = wire.Receiver("state")
-    stop = _Stop()
-    old_int = signal.signal(signal.SIGINT, stop)
-    old_term = signal.signal(signal.SIGTERM, stop)
+    stop = StopOnSignals()
     log = None
     if opts.out_dir is not None:
         metadata = {"scenario": json.dumps(scenario_to_dict(sc)), "policy": opts.policy}
@@ -246,8 +235,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         link.close()
         if log is not None:
             log.close()
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
+        stop.restore()
     lat = np.asarray(latencies_us) if latencies_us else np.zeros(1)
     summary = {
         "policy": opts.policy,

@@ -11,7 +11,6 @@ and after 20 ms of simulated time without a valid command the watchdog damps the
 from __future__ import annotations
 
 import json
-import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +19,7 @@ from typing import Literal
 from go2 import wire
 from go2.constants import CONTROL_DT
 from go2.mcaplog import McapLog
-from go2.procinfo import peak_rss_mb
+from go2.procinfo import StopOnSignals, peak_rss_mb
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink, fault_config_for
 from sim_server.sim import Go2Sim
@@ -65,14 +64,6 @@ class SimResult:
         }
 
 
-class _Stop:
-    def __init__(self) -> None:
-        self.flag = False
-
-    def __call__(self, signum: int, frame: object) -> None:
-        self.flag = True
-
-
 def _fault_config(sc: Scenario) -> FaultConfig:
     return fault_config_for(sc.faults, seed=sc.seed + 1)
 
@@ -83,9 +74,7 @@ def run_sim(opts: SimOptions) -> SimResult:
     duration = opts.duration_s if opts.duration_s is not None else sc.duration_s
     sim = Go2Sim(sc)
     rx = wire.Receiver("command")
-    stop = _Stop()
-    old_int = signal.signal(signal.SIGINT, stop)
-    old_term = signal.signal(signal.SIGTERM, stop)
+    stop = StopOnSignals()
     truth_log = None
     if opts.out_dir is not None:
         truth_log = McapLog(
@@ -152,8 +141,7 @@ def run_sim(opts: SimOptions) -> SimResult:
         link.close()
         if truth_log is not None:
             truth_log.close()
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
+        stop.restore()
     c = sim.counters
     result = SimResult(
         sim_s=sim.t,
