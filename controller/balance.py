@@ -18,8 +18,10 @@ Per tick (DESIGN.md "The mathematics" and the feasibility findings):
    it decays on two feet.
 4. A, B from ``vbl_matrices`` with r_i = contact point − CoM and the composite inertia about the
    CoM (A with every loaded foot's force, B with the support feet's columns); P from
-   ``riccati``, re-solved every ``riccati_every`` ticks and on a support change. Between solves
-   B is rebuilt each tick from J⁻¹R_dᵀ cached at the solve (:func:`input_matrix`). Four feet
+   the Riccati equation, solved at once on the first tick and on a support change, and
+   otherwise re-solved every ``riccati_every`` ticks one sign-iteration step per tick
+   (:class:`controller.vbl.SignRiccati`: no tick carries a whole solve). Between solves B is
+   rebuilt each tick from J⁻¹R_dᵀ cached at the solve's start (:func:`input_matrix`). Four feet
    use ``q_diag_four`` (stiffer CoM position), two feet ``q_diag`` (the findings' weights).
 5. δf from ``ForceQP.solve`` (or, in two-leg mode with a network for the pair, δu from the
    network and a runtime guard onto the friction pyramid and force bounds).
@@ -59,11 +61,11 @@ from controller.vbl import (
     Q_DIAG_DEFAULT,
     Reference,
     RigidBodyState,
+    SignRiccati,
     VblError,
     error_state,
     lqr_weights,
     reference_forces,
-    riccati,
     vbl_matrices,
 )
 from go2.constants import CONTROL_DT, E_P, E_V, E_W, F_MAX, F_MIN, GRAVITY, N_E, N_LEGS, N_MOTORS
@@ -171,6 +173,8 @@ class BalanceMemory:
     f_int: np.ndarray = field(default_factory=lambda: np.zeros(3))
     z_d: float | None = None
     yaw_d: float | None = None
+    riccati_job: SignRiccati | None = None  # the periodic re-solve in progress
+    riccati_job_JiRt: np.ndarray = field(default_factory=lambda: np.eye(3))  # J⁻¹R_dᵀ at its start
 
 
 @dataclass(frozen=True)
@@ -338,22 +342,47 @@ class BalanceController:
         f[ramp] = f_all[ramp] * plan.load[ramp, None]
         return f, ramp
 
-    def _riccati_due(self, support: np.ndarray) -> bool:
-        mem = self.mem
-        key = tuple(bool(x) for x in support)
-        return mem.P is None or key != mem.P_support or mem.ticks_since_riccati >= self.cfg.riccati_every
-
     def _solve_riccati(self, A: np.ndarray, B: np.ndarray, support: np.ndarray) -> str:
-        """Re-solve P; on failure keep the previous P and return the error text."""
+        """Re-solve P now (first tick, support change); on failure keep the previous P and
+        return the error text."""
         mem = self.mem
         Q, R = self._Q_R[int(support.sum())]
         mem.ticks_since_riccati = 0
+        mem.riccati_job = None
         try:
-            mem.P = riccati(A, B, Q, R)
+            mem.P = SignRiccati(A, B, Q, R).solve()
         except VblError as exc:
             return str(exc)
         mem.P_support = tuple(bool(x) for x in support)
         return ""
+
+    def _refresh_riccati(self, body: BodyEstimate, ref: Reference, r: np.ndarray, f_loaded: np.ndarray,
+                         support: np.ndarray, loaded: np.ndarray) -> bool:
+        """The periodic re-solve, one sign-iteration step per tick (:class:`SignRiccati`): every
+        ``riccati_every`` ticks a solve starts from this tick's A, B; when it converges (~9 ticks
+        later) its P and the J⁻¹R_dᵀ of its start replace the held ones. A failed re-solve keeps
+        the previous P. Returns whether P was replaced this tick."""
+        mem = self.mem
+        job = mem.riccati_job
+        if job is None:
+            if mem.ticks_since_riccati < self.cfg.riccati_every:
+                return False
+            A, B_all = vbl_matrices(body.mass_kg, body.I_com_world, ref.R_world_base, r, f_loaded)
+            Q, R = self._Q_R[int(support.sum())]
+            job = SignRiccati(A, B_all[:, np.repeat(support[loaded], 3)], Q, R)
+            mem.riccati_job = job
+            mem.riccati_job_JiRt = inertia_map(body.I_com_world, ref.R_world_base)
+            mem.ticks_since_riccati = 0
+        try:
+            if not job.step():
+                return False
+        except VblError:
+            mem.riccati_job = None
+            return False
+        mem.riccati_job = None
+        mem.P = job.P
+        self._JiRt = mem.riccati_job_JiRt
+        return True
 
     def tick(
         self,
@@ -392,7 +421,8 @@ class BalanceController:
                 # too); B only for the support feet, the QP's variables. A is only needed for a
                 # Riccati solve; B every tick, from J⁻¹R_dᵀ cached with P (the inertia changes slowly).
                 r = p_contact[loaded] - body.p_com_world
-                if self._riccati_due(support):
+                key = tuple(bool(x) for x in support)
+                if mem.P is None or key != mem.P_support:
                     A, B_all = vbl_matrices(body.mass_kg, body.I_com_world, ref.R_world_base, r, f_ref4[loaded])
                     B = B_all[:, np.repeat(support[loaded], 3)]
                     ric_fail = self._solve_riccati(A, B, support)
@@ -402,6 +432,7 @@ class BalanceController:
                     self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
                 else:
                     B = input_matrix(body.mass_kg, self._JiRt, p_contact[support] - body.p_com_world)
+                    riccati_solved = self._refresh_riccati(body, ref, r, f_ref4[loaded], support, loaded)
                 mem.ticks_since_riccati += 1
                 f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
                 if mem.P is not None:
@@ -462,7 +493,7 @@ class BalanceController:
             got = [bool(x) for x in held.support]
             raise VblError(f"held.support: {got} is not allowed (needs the plan's {[bool(x) for x in support]})")
         mem.f_int = mem.f_int * math.exp(-CONTROL_DT / cfg.int_decay_s)
-        mem.ticks_since_riccati = cfg.riccati_every  # the next own-model tick re-solves P
+        mem.ticks_since_riccati = cfg.riccati_every  # the next own-model tick starts a re-solve
         qp_res = self.qp.solve(e, held.P, held.B, held.u_d, support, mem.delta_f_prev)
         if not qp_res.ok:
             return None, np.zeros((N_LEGS, 3)), qp_res, f"force QP: {qp_res.status}"

@@ -15,6 +15,7 @@ f_i = f_ref,i + δf_i, to first order
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -191,3 +192,91 @@ def riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.nd
     if not max_re < 0.0:
         raise VblError(f"riccati: closed loop max Re(eig) = {max_re:.3g} (needs < 0, Hurwitz)")
     return P
+
+
+class SignRiccati:
+    """The same CARE solved by the matrix sign function of its Hamiltonian, one Newton step at a time.
+
+    ``scipy.linalg.solve_continuous_are`` takes ~0.9 ms for the 12-state model (a QZ decomposition
+    with Python around it); one determinant-scaled Newton step of the sign iteration
+    Z ← ½(cZ + (cZ)⁻¹) on the 24 × 24 Hamiltonian H = [[A, −BR⁻¹Bᵀ], [−Q, −Aᵀ]] takes ~35 µs, and
+    ~8 of them converge. The controller spreads them over consecutive ticks (:meth:`step` once
+    per tick), so no tick carries a whole solve; :meth:`solve` runs them all at once (support
+    changes, the first tick). sign(H) = W gives P from [W₁₂; W₂₂ + I] P = −[W₁₁ + I; W₂₁]
+    (Roberts 1971; Byers 1987 for the scaling). The result passes the same checks as
+    :func:`riccati` (finite, closed loop Hurwitz) or :meth:`step` raises VblError.
+    """
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
+                 tol: float = 1e-12, max_iter: int = 60) -> None:
+        n = A.shape[0]
+        self.A, self.B, self.R = A, B, R
+        G = B @ np.linalg.solve(R, B.T)
+        self._Z = np.block([[A, -G], [-Q, -A.T]])
+        self._n = n
+        self._tol = tol
+        self._max_iter = max_iter
+        self.iterations = 0
+        self._scale = True
+        self._last_change = math.inf
+        self._done = False
+        self.P: np.ndarray | None = None
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    def step(self) -> bool:
+        """One Newton step of the sign iteration (and, at convergence, P). True when P is ready."""
+        if self._done:
+            return True
+        Z = self._Z
+        try:
+            Zi = np.linalg.inv(Z)
+        except np.linalg.LinAlgError:
+            raise VblError("riccati: the Hamiltonian has eigenvalues on the imaginary axis (needs a "
+                           "stabilisable, detectable (A, B, Q))") from None
+        if self._scale:
+            det = abs(float(np.linalg.det(Z)))
+            c = det ** (-1.0 / (2 * self._n)) if det > 0.0 and math.isfinite(det) else 1.0
+        else:
+            c = 1.0
+        Zn = 0.5 * (c * Z + Zi / c)
+        self.iterations += 1
+        change = float(np.abs(Zn - Z).sum(axis=0).max()) / max(float(np.abs(Zn).sum(axis=0).max()), 1e-300)
+        self._Z = Zn
+        if change < 1e-2:
+            self._scale = False  # scaling only speeds up the early steps; near sign(H) it would stall
+        # Converged, or (quadratic convergence stalled at rounding level) no longer improving.
+        stalled = not self._scale and change < 1e-6 and change >= self._last_change
+        self._last_change = change
+        if change <= self._tol or stalled:
+            self._finish()
+            return True
+        if not np.all(np.isfinite(Zn)) or self.iterations >= self._max_iter:
+            raise VblError(f"riccati: sign iteration did not converge in {self.iterations} steps "
+                           f"(last relative change {change:.2g})")
+        return False
+
+    def _finish(self) -> None:
+        n, W = self._n, self._Z
+        eye = np.eye(n)
+        M = np.vstack([W[:n, n:], W[n:, n:] + eye])
+        N = -np.vstack([W[:n, :n] + eye, W[n:, :n]])
+        P = np.linalg.lstsq(M, N, rcond=None)[0]
+        if not np.all(np.isfinite(P)):
+            raise VblError("riccati: P is not finite (needs a stabilisable (A, B))")
+        P = 0.5 * (P + P.T)
+        K = np.linalg.solve(self.R, self.B.T @ P)
+        max_re = float(np.max(np.linalg.eigvals(self.A - self.B @ K).real))
+        if not max_re < 0.0:
+            raise VblError(f"riccati: closed loop max Re(eig) = {max_re:.3g} (needs < 0, Hurwitz)")
+        self.P = P
+        self._done = True
+
+    def solve(self) -> np.ndarray:
+        """All remaining steps now; returns P."""
+        while not self.step():
+            pass
+        assert self.P is not None
+        return self.P

@@ -5,11 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller.so3 import exp_so3, hat, rot_error, yaw_rot
 from controller.vbl import (
     Reference,
     RigidBodyState,
+    SignRiccati,
     VblError,
     error_state,
     lqr_weights,
@@ -322,3 +325,51 @@ def test_riccati_rejects_unstabilisable() -> None:
     Q, R = lqr_weights(1)
     with pytest.raises(VblError, match="riccati"):
         riccati(A, B, Q, R)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_sign_riccati_equals_scipy_on_the_go2_models(case: str) -> None:
+    """The controller's stepwise sign-function solve gives scipy's CARE solution."""
+    legs = CASES[case]
+    _, _, A, B = _model(legs, yaw_rot(0.3))
+    Q, R = lqr_weights(len(legs))
+    P_ref = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    job = SignRiccati(A, B, Q, R)
+    steps = 0
+    while not job.step():
+        steps += 1
+    assert 4 <= steps <= 20  # a few ticks' work, not one
+    assert job.P is not None
+    np.testing.assert_allclose(job.P, P_ref, rtol=1e-9, atol=1e-9 * np.abs(P_ref).max())
+    np.testing.assert_allclose(SignRiccati(A, B, Q, R).solve(), job.P, rtol=0, atol=0)  # deterministic
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 8), m=st.integers(1, 4), q_exp=st.floats(0.0, 5.0))
+def test_sign_riccati_matches_scipy_on_random_controllable_systems(seed: int, n: int, m: int, q_exp: float) -> None:
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 1.0, (n, n))
+    B = rng.normal(0.0, 1.0, (n, m))
+    if np.linalg.matrix_rank(np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])) < n:
+        return  # not controllable: no unique stabilising solution to compare
+    Q = np.diag(10.0 ** rng.uniform(-1.0, q_exp, n))
+    R = np.diag(10.0 ** rng.uniform(-1.0, 1.0, m))
+    try:
+        P_ref = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError):
+        return
+    P = SignRiccati(A, B, Q, R).solve()
+    res = A.T @ P + P @ A - P @ B @ np.linalg.solve(R, B.T @ P) + Q
+    assert np.abs(res).max() <= 1e-6 * max(np.abs(Q).max(), 1.0) * max(1.0, np.abs(P).max())
+    np.testing.assert_allclose(P, P_ref, rtol=1e-6, atol=1e-8 * np.abs(P_ref).max())
+
+
+def test_sign_riccati_rejects_unstabilisable() -> None:
+    A = np.zeros((12, 12))
+    B = np.zeros((12, 3))
+    B[3:6] = np.eye(3)
+    A[E_P, E_V] = np.eye(3)
+    A[E_W, E_W] = np.eye(3)  # unstable and unactuated
+    Q, R = lqr_weights(1)
+    with pytest.raises(VblError, match="riccati"):
+        SignRiccati(A, B, Q, R).solve()
