@@ -186,8 +186,10 @@ def _load_networks(cfg: ControllerConfig) -> dict[str, DuPolicy]:
     return nets
 
 
-def _arr(a: np.ndarray) -> list[float]:
-    return np.round(np.ravel(a), 7).tolist()
+def _arr(a: np.ndarray) -> np.ndarray:
+    """A log copy of an array, flattened, float32 (~7 significant digits: logs and plots; the
+    commands themselves are logged exactly as raw wire bytes)."""
+    return np.ravel(a).astype(np.float32)
 
 
 class Controller:
@@ -409,7 +411,7 @@ class Controller:
             "v": _arr(est.v_base_world),
             "quat": _arr(est.quat_wxyz),
             "w": _arr(est.w_base),
-            "contact": [bool(c) for c in est.contact],
+            "contact": np.array(est.contact, dtype=bool),
         }
         if mem.mode == Mode.DAMP:
             return self._damp(st)

@@ -19,7 +19,7 @@ import numpy as np
 from go2 import wire
 from go2.constants import TICK_UNIT_S
 from go2.mcaplog import McapLog
-from go2.procinfo import StopOnSignals, peak_rss_mb
+from go2.procinfo import StopOnSignals, peak_rss_mb, quiet_gc
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkConfig, fault_config_for
 
@@ -82,8 +82,9 @@ class _ArrivalClockLink(ControllerLink):
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parent / "models"
 
 
-def _arr(a: np.ndarray) -> list[float]:
-    return [round(float(x), 6) for x in a]
+def _arr(a: np.ndarray) -> np.ndarray:
+    """A log copy of a decoded array: float32 (the raw bytes beside it carry the exact values)."""
+    return np.asarray(a, dtype=np.float32)
 
 
 def run_controller(opts: ControllerOptions) -> dict:
@@ -104,7 +105,9 @@ def run_controller(opts: ControllerOptions) -> dict:
         if opts.collect is not None:
             metadata["collect_pair"] = opts.collect.pair
             metadata["collect"] = json.dumps(opts.collect.to_dict())
-        log = McapLog(Path(opts.out_dir) / "run.mcap", metadata=metadata)
+        # Deferred: each tick's messages are encoded at once and stored while the loop waits for
+        # the next state (McapLog.pump), so the log never stands between a state and its command.
+        log = McapLog(Path(opts.out_dir) / "run.mcap", metadata=metadata, deferred=True)
     link = _ArrivalClockLink(opts.link)
     rx_link = (
         FaultyLink(
@@ -124,13 +127,17 @@ def run_controller(opts: ControllerOptions) -> dict:
     last_state_wall: float | None = None
     last_footholds: bytes | None = None
     states_skipped = 0  # stale states skipped because a newer one was already waiting
+    quiet_gc()
     t_start = time.monotonic()
     reason = "duration"
     try:
         while not stop.flag:
             # Faults start with the run: until the first command is sent the states (the
             # simulator's first one, republished at t = 0) come straight from the link.
-            payload = (rx_link if seq >= 0 else link).recv_state(0.05)
+            src = rx_link if seq >= 0 else link
+            if log is not None and log.pending:
+                log.pump(src.state_pending)
+            payload = src.recv_state(0.05)
             now = time.monotonic()
             if payload is None:
                 if last_state_wall is None and now - t_start > opts.connect_timeout_s:
@@ -202,7 +209,7 @@ def run_controller(opts: ControllerOptions) -> dict:
                         "q": _arr(msg.q),
                         "dq": _arr(msg.dq),
                         "tau": _arr(msg.tau),
-                        "flags": [int(x) for x in msg.flags],
+                        "flags": np.asarray(msg.flags),
                         "quat": _arr(msg.quat),
                         "gyro": _arr(msg.gyro),
                         "acc": _arr(msg.acc),

@@ -11,16 +11,18 @@ included: it stops there rather than return a silently shortened log (see
 
 from __future__ import annotations
 
+import collections
 import io
 import json
-import math
 import os
 import struct
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
+import orjson
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -44,10 +46,16 @@ def schema_for(example: dict[str, Any], title: str) -> dict[str, Any]:
     """A JSON schema describing ``example``'s fields (numbers, bools, strings, arrays, objects)."""
 
     def describe(v: Any, name: str) -> dict[str, Any]:
-        if isinstance(v, bool):
+        if isinstance(v, bool | np.bool_):
             return {"type": "boolean"}
-        if isinstance(v, int | float):
+        if isinstance(v, int | float | np.number):
             return _number_schema(name)
+        if isinstance(v, np.ndarray):
+            if v.dtype == np.bool_:
+                return {"type": "array", "items": {"type": "boolean"}}
+            if v.ndim != 1 or not np.issubdtype(v.dtype, np.number):
+                raise TypeError(f"log field {name!r}: arrays must be 1-D numeric or bool, got {v.dtype} {v.shape}")
+            return {"type": "array", "items": _number_schema(name)}
         if isinstance(v, str):
             return {"type": "string"}
         if isinstance(v, list | tuple):
@@ -67,15 +75,24 @@ def schema_for(example: dict[str, Any], title: str) -> dict[str, Any]:
     return schema
 
 
-def _clean(obj: Any) -> Any:
-    """Replace non-finite floats (not valid JSON) by None."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
-    return obj
+#: JSON encoding of log messages: orjson writes numpy arrays directly (float32 arrays with their
+#: own shortest repr: ~7 significant digits, enough for logs, the raw wire bytes carry the exact
+#: values) and NaN/±inf as null (plain JSON has no such numbers), ~10× faster than ``json``.
+_DUMPS_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+
+
+def _default(v: Any) -> Any:
+    """What orjson does not write itself: strided numpy arrays and numpy scalars."""
+    if isinstance(v, np.ndarray):
+        return np.ascontiguousarray(v)
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"type {type(v).__name__} is not JSON-encodable")
+
+
+def encode_message(obj: dict[str, Any]) -> bytes:
+    """One log message as JSON bytes (what :meth:`McapLog.write` stores)."""
+    return orjson.dumps(obj, default=_default, option=_DUMPS_OPTIONS)
 
 
 class McapLog:
@@ -86,8 +103,9 @@ class McapLog:
         path: str | Path,
         *,
         flush_every_s: float = 0.5,
-        chunk_size: int = 512 * 1024,
+        chunk_size: int = 64 * 1024,
         metadata: dict[str, str] | None = None,
+        deferred: bool = False,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -98,7 +116,8 @@ class McapLog:
             self._writer.add_metadata("ultraslow", metadata)
         self._writer.flush()  # magic, header and metadata on disk at once: a kill leaves a valid head
         self._channels: dict[str, int] = {}
-        self._seq: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self._pending: collections.deque[tuple[int, int, bytes]] | None = collections.deque() if deferred else None
         self._flush_every_ns = int(flush_every_s * 1e9)
         self._last_flush_ns: int | None = None
         self._closed = False
@@ -112,23 +131,50 @@ class McapLog:
             )
             cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self._channels[topic] = cid
-            self._seq[topic] = 0
+            self._seq[cid] = 0
         return cid
 
     def write(self, topic: str, t_s: float, obj: dict[str, Any]) -> None:
-        """Log ``obj`` on ``topic`` at log time ``t_s`` [s] (simulated or wall time, per file)."""
+        """Log ``obj`` on ``topic`` at log time ``t_s`` [s] (simulated or wall time, per file).
+
+        With ``deferred`` the message is encoded now (so later changes to its arrays do not
+        matter) and stored by :meth:`pump` or :meth:`close`; otherwise at once."""
         cid = self._channel(topic, obj)
         t_ns = int(round(t_s * 1e9))
-        data = json.dumps(_clean(obj), separators=(",", ":")).encode()
-        self._seq[topic] += 1
-        self._writer.add_message(
-            channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=self._seq[topic]
-        )
+        data = encode_message(obj)
+        if self._pending is not None:
+            self._pending.append((cid, t_ns, data))
+        else:
+            self._add(cid, t_ns, data)
+
+    def _add(self, cid: int, t_ns: int, data: bytes) -> None:
+        seq = self._seq[cid] = self._seq[cid] + 1
+        self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
         if self._last_flush_ns is None:
             self._last_flush_ns = t_ns
         elif t_ns - self._last_flush_ns >= self._flush_every_ns:
             self.flush()
             self._last_flush_ns = t_ns
+
+    @property
+    def pending(self) -> int:
+        """Messages encoded but not yet stored (deferred mode)."""
+        return len(self._pending) if self._pending is not None else 0
+
+    def pump(self, stop: Callable[[], bool], max_messages: int | None = None) -> int:
+        """Store deferred messages until ``stop()`` is true, none are left, or ``max_messages``
+        were stored; returns how many were stored. A control loop calls this while it waits
+        for its next input, with ``stop`` saying that the input is there: the log then never
+        delays a tick by more than one message (~10 µs; a chunk's compression, ~0.1 ms at the
+        default chunk size, when that message closes one)."""
+        q = self._pending
+        if q is None:
+            return 0
+        n = 0
+        while q and (max_messages is None or n < max_messages) and not stop():
+            self._add(*q.popleft())
+            n += 1
+        return n
 
     def flush(self) -> None:
         """Close the current chunk and push it to disk (survives kill -9 from here on)."""
@@ -138,6 +184,8 @@ class McapLog:
 
     def close(self) -> None:
         if not self._closed:
+            if self._pending:
+                self.pump(lambda: False)
             self._writer.finish()
             self._file.close()
             self._closed = True
@@ -341,7 +389,7 @@ def _walk(path: str | Path, want: set[str] | None, stop_at_data: bool = False) -
                             raise _Damaged(offset, f"message on undeclared channel {rec.channel_id}")
                         if want is not None and topic not in want:
                             continue
-                        obj = json.loads(rec.data)
+                        obj = orjson.loads(rec.data)
                         if not isinstance(obj, dict):
                             raise _Damaged(offset, f"message on {topic!r} is JSON {type(obj).__name__}, not an object")
                         items.append(("message", topic, rec.log_time / 1e9, obj))

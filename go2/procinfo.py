@@ -29,3 +29,20 @@ class StopOnSignals:
     def restore(self) -> None:
         for s, h in self._old.items():
             self._signal.signal(s, h)
+
+
+def quiet_gc(gen0_threshold: int = 20_000) -> None:
+    """Keep the cyclic garbage collector out of a control loop's ticks.
+
+    Call once, after setup and before the loop: everything allocated so far (the imported
+    libraries, the models: some 10⁵ objects) moves to the permanent generation
+    (``gc.freeze``), so a full collection no longer walks it — that walk took tens of ms, once
+    every ~100 ticks. A higher generation-0 threshold makes the young collections rarer; the loop
+    creates few reference cycles, and the collector still runs (nothing is switched off).
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    _, g1, g2 = gc.get_threshold()
+    gc.set_threshold(gen0_threshold, g1, g2)

@@ -527,6 +527,12 @@ class _CanSide:
                 self._take(msg)
         return self._ready.popleft()
 
+    def poll(self) -> bool:
+        """Take the frames already received (never blocks); True when a whole message is ready."""
+        while not self._ready and (msg := self._recv_frame(0.0)) is not None:
+            self._take(msg)
+        return bool(self._ready)
+
     def drain(self) -> list[bytes]:
         while (msg := self._recv_frame(0.0)) is not None:
             self._take(msg)
@@ -589,6 +595,12 @@ class _Link:
         if self._can is not None:
             return self._can.drain()
         return _queue_drain(self._rx)
+
+    def _pending(self) -> bool:
+        """A received message is waiting (never blocks): the cue for a loop to stop background work."""
+        if self._can is not None:
+            return self._can.poll()
+        return not self._rx.empty()
 
     # --- send ---
     def _send(self, pub: zenoh.Publisher | None, payload: bytes, what: str) -> None:
@@ -733,6 +745,10 @@ class ControllerLink(_Link):
     def drain_states(self) -> list[bytes]:
         """Every state payload pending, oldest first; never blocks."""
         return self._drain()
+
+    def state_pending(self) -> bool:
+        """A state (or, on CAN, all of its frames) has arrived and waits; never blocks."""
+        return self._pending()
 
     def latest_footholds(self) -> bytes | None:
         """Newest footholds JSON seen so far, or None; never blocks."""
@@ -992,6 +1008,11 @@ class FaultyLink:
     def drain_states(self) -> list[bytes]:
         self._expect(ControllerLink, "drain_states")
         return self.drain()
+
+    def state_pending(self) -> bool:
+        """A state arrived on the wrapped link (a held, delayed one is released by recv_state)."""
+        self._expect(ControllerLink, "state_pending")
+        return self.link._pending()
 
     def _expect(self, kind: type, method: str) -> None:
         if not isinstance(self.link, kind):

@@ -309,3 +309,26 @@ def test_missing_log_and_folder_are_log_errors(tmp_path: Path) -> None:
     (tmp_path / "empty-run").mkdir()
     res = _ultraslow("report", str(tmp_path / "empty-run"))
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+def test_deferred_log_stores_in_pump_and_close_with_numpy_fields(tmp_path: Path) -> None:
+    """The controller's deferred log: messages encoded at write (later changes to an array do not
+    leak in), stored only by pump/close, numpy arrays as JSON arrays, NaN as null."""
+    path = tmp_path / "d.mcap"
+    log = McapLog(path, deferred=True)
+    a = np.array([1.0, 2.5, np.nan], dtype=np.float64)
+    log.write("/x", 0.002, {"a": a, "f32": np.array([0.1], dtype=np.float32), "b": np.array([True, False])})
+    a[0] = 99.0  # after the write: must not show in the log
+    for k in range(9):
+        log.write("/y", 0.004 + 0.002 * k, {"k": k, "v": np.arange(3.0)[::-1]})  # strided view
+    assert log.pending == 10
+    calls = iter([False, False, False, True])
+    assert log.pump(lambda: next(calls)) == 3  # stops when the loop's input arrived
+    assert log.pending == 7
+    assert log.pump(lambda: False, max_messages=2) == 2
+    log.close()
+    msgs = list(read_messages(path))
+    assert [t for t, _, _ in msgs] == ["/x"] + ["/y"] * 9
+    assert msgs[0][2] == {"a": [1.0, 2.5, None], "f32": [0.1], "b": [True, False]}
+    assert [m["k"] for _, _, m in msgs[1:]] == list(range(9))
+    assert msgs[1][2]["v"] == [2.0, 1.0, 0.0]
