@@ -15,8 +15,11 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
+# The headline: the diagonal gait over the appearing-peg course with the shipped certified
+# networks (lockstep, ~4 min here); report.json and the plots land in runs/demo.
 demo: install
-	$(BIN)/ultraslow run --scenario flat --policy stand --duration 10 --out runs/demo
+	$(BIN)/ultraslow run --scenario pegs --policy nn --out runs/demo
+	@echo "demo: report and plots in runs/demo (report.json, trajectories_3d.png, com_error.png, placement.png)"
 
 test: install
 	$(BIN)/python -m pytest -q
