@@ -32,7 +32,10 @@ from go2.constants import HIP_OFFSET, LEGS, PAIRS, THIGH_OFFSET_Y
 # Course timing used to schedule peg appearance (the gait sequencer follows the same figures).
 COURSE_T_START_S = 2.0  #: stand-up before the first step [s]
 COURSE_TWO_LEG_S = 10.0  #: two-leg phase of one course step: shift, lift, hold, lower [s]
-LEG_REACH_M = 0.25  #: largest distance between consecutive footholds of one leg [m]
+#: Largest distance between consecutive footholds of one leg [m]: a foot steps every other course
+#: step (2 × 0.10 m) plus the two pegs' jitter (≤ 2 × 0.03 m). Whether a given foothold is reachable
+#: at the planned body pose is the gait's check (controller.gait: joint ranges, leg length).
+LEG_REACH_M = 0.26
 
 _MAX_SHOW = 80
 

@@ -35,7 +35,7 @@ from go2.scenario import (
     step_need_time_s,
 )
 
-BUILTINS = ["balance", "flat", "pegs", "push", "slippery"]
+BUILTINS = ["balance", "flat", "grip", "pegs", "push", "slippery"]
 
 
 def _nominal(leg: str) -> tuple[float, float]:
@@ -91,6 +91,16 @@ def test_builtin_contents() -> None:
 
     flat = load_scenario("flat")
     assert flat.duration_s == 10 and flat.start == "stand" and flat.pushes == ()
+
+
+def test_grip_patches_lie_under_the_lifted_pair() -> None:
+    sc = load_scenario("grip")
+    (support,) = sc.gait.pairs
+    lifted = next(p for p in PAIRS if p != support)
+    for leg in LEGS:
+        x, y = _nominal(leg)
+        expected = 0.3 if leg in PAIRS[lifted] else sc.terrain.friction
+        assert friction_at(sc, x, y) == pytest.approx(expected)
 
 
 def test_friction_on_and_off_patch() -> None:
@@ -200,7 +210,7 @@ BAD_OVERRIDES = [
     (["pegs.steps=true"], "pegs.steps", "an integer in [0, 200]"),
     (["pegs.appear=later"], "pegs.appear", "all, sequential"),
     (["pegs.appear_delay_s=[3, 1]"], "pegs.appear_delay_s", "a <= b"),
-    (["pegs.step_length_m=0.12"], "pegs.step_length_m", "2*(step_length_m + jitter_m) <= 0.25"),
+    (["pegs.step_length_m=0.125"], "pegs.step_length_m", "2*(step_length_m + jitter_m) <= 0.26"),
     (["faults.drop_rate=1.5"], "faults.drop_rate", "a number in [0, 1]"),
     (["faults.outage_at_s=-1"], "faults.outage_at_s", "null or a number >= 0"),
     (["gait.pairs=[lfrh, xx]"], "gait.pairs[1]", "lfrh, rflh"),
@@ -243,7 +253,7 @@ def test_missing_file_and_unknown_name(tmp_path: Path) -> None:
             load_scenario(name)
         message = str(info.value)
         assert "\n" not in message and repr(name) in message
-        assert "allowed: balance, flat, pegs, push, slippery or a path to a YAML file" in message
+        assert "allowed: balance, flat, grip, pegs, push, slippery or a path to a YAML file" in message
 
 
 @pytest.mark.parametrize(
@@ -350,9 +360,10 @@ def test_course_flat_and_list() -> None:
 
 def test_course_reach_guard() -> None:
     # the construction-time bound is what keeps every generated course reachable
-    PegsConfig(step_length_m=0.115, jitter_m=0.01)
+    PegsConfig(step_length_m=0.12, jitter_m=0.01)
+    PegsConfig(step_length_m=0.10, jitter_m=0.03)  # issue 4's jitter variant of the default course
     with pytest.raises(ScenarioError, match="step_length_m"):
-        PegsConfig(step_length_m=0.12, jitter_m=0.01)
+        PegsConfig(step_length_m=0.125, jitter_m=0.01)
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
