@@ -623,6 +623,181 @@ def certify(
         raise typer.Exit(1)
 
 
+def _sweep_progress(enabled: bool) -> Any:
+    """A rich progress bar on stderr (a no-op context when ``enabled`` is false)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        disable=not enabled,
+        transient=False,
+    )
+
+
+@app.command("sweep-push")
+def sweep_push(
+    policy: Annotated[
+        str, typer.Option("--policy", help="Policy under test: vbl (VBL-QP teacher) or nn (certified networks).")
+    ] = "vbl",
+    direction: Annotated[
+        str,
+        typer.Option("--direction", help="Push direction: lateral (world +y), forward (world +x) or both."),
+    ] = "both",
+    pair: Annotated[
+        str, typer.Option("--pair", help="Support diagonal held when pushed: rflh (FR+RL) or lfrh (FL+RR).")
+    ] = "rflh",
+    push_duration: Annotated[float, typer.Option("--push-duration", help="Push duration [s].")] = 0.1,
+    push_at: Annotated[
+        float, typer.Option("--push-at", help="Push start after the two-leg hold starts [s].")
+    ] = 2.0,
+    max_force: Annotated[
+        float, typer.Option("--max-force", help="Largest push tried, and tried first [N].")
+    ] = 100.0,
+    tol: Annotated[
+        float, typer.Option("--tol", help="Bisection stops when [survived, failed] is this narrow [N].")
+    ] = 1.0,
+    settle: Annotated[
+        float, typer.Option("--settle", help="Four-leg settle before the shift (gait.settle_s) [s].")
+    ] = 2.0,
+    hold: Annotated[float, typer.Option("--hold", help="Two-leg hold (gait.hold_s) [s].")] = 6.0,
+    set_: SetOpt = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", help="Sweep folder (each trial's run folder and sweep.json); default runs/sweep-push-<time>."
+        ),
+    ] = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Largest push [N] the policy survives on two legs, per direction, by bisection over lockstep balance runs."""
+    import time as _time
+
+    from tools.sweep import PushSweepConfig, SweepError, bisection_trials, format_push_result, parse_directions
+    from tools.sweep import sweep_push as do_sweep
+
+    out_dir = out if out is not None else Path("runs") / f"sweep-push-{_time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        dirs = parse_directions(direction)
+        cfg = PushSweepConfig(
+            policy=policy, directions=dirs, pair=pair, push_duration_s=push_duration, push_at_s=push_at,
+            max_force_n=max_force, tol_n=tol, settle_s=settle, hold_s=hold, sets=tuple(set_ or ()), out_dir=out_dir,
+        )
+        from tools.sweep import push_scenario
+
+        push_scenario(cfg, dirs[0], max_force)  # a bad --set fails here, before any run
+    except SweepError as exc:
+        _fail(str(exc))
+    per_dir = bisection_trials(max_force, tol)
+    with _sweep_progress(not json_) as prog:
+        task = prog.add_task("sweep-push", total=per_dir * len(dirs))
+        counts: dict[str, int] = {}
+
+        def start(d: str, f: float) -> None:
+            prog.update(task, description=f"{d} {f:7.2f} N")
+
+        def done(t: dict[str, Any]) -> None:
+            counts[t["direction"]] = counts.get(t["direction"], 0) + 1
+            prog.advance(task)
+            verdict = "survived" if t["survived"] else "failed"
+            prog.console.print(
+                f"{t['direction']:8s} {t['force_n']:7.2f} N: fell {t['fell']}, two-leg hold {t['hold_s']:.2f} s, "
+                f"hold completed {t['hold_completed']} -> {verdict}  ({t['run_dir']})",
+                soft_wrap=True, markup=False, highlight=False,
+            )
+            if t["survived"] and t["force_n"] >= max_force:  # the search stops at once
+                prog.advance(task, per_dir - counts[t["direction"]])
+
+        try:
+            res = do_sweep(cfg, on_start=start, on_done=done)
+        except SweepError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from None
+        except KeyboardInterrupt:
+            typer.echo(f"sweep-push: interrupted; trials so far in {out_dir / 'sweep.json'}", err=True)
+            raise typer.Exit(130) from None
+        prog.update(task, completed=per_dir * len(dirs), description="sweep-push done")
+    if json_:
+        typer.echo(json.dumps(res, indent=2))
+    else:
+        typer.echo(format_push_result(res))
+        typer.echo(f"\nsweep.json: {out_dir / 'sweep.json'}")
+
+
+@app.command("sweep-gait")
+def sweep_gait(
+    policies: Annotated[
+        str, typer.Option("--policies", help="Comma list of policies, each run on every variant (nn, vbl, stand).")
+    ] = "nn,vbl",
+    variant: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--variant",
+            help="'name:key=value,key=value' (scenario --set overrides; seed=N sets the seed); repeatable, "
+            "replaces the default variants (seeds 0-2, peg jitter 0.03 m, friction 0.5, payload 1 kg, pegs 3 cm).",
+        ),
+    ] = None,
+    scenario: ScenarioOpt = "pegs",
+    clock: ClockOpt = "lockstep",
+    duration: DurationOpt = None,
+    jobs: Annotated[
+        int, typer.Option("--jobs", help="Runs at a time (each is two processes; keep 1 with --clock realtime).")
+    ] = 1,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Sweep folder (run folders, sweep.json, table.md); default runs/sweep-gait-<time>."),
+    ] = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Matrix of course runs (variants x policies): a markdown table of the metrics against the targets."""
+    import time as _time
+
+    from tools.sweep import GaitSweepConfig, SweepError, gait_scenarios, parse_policies, parse_variants
+    from tools.sweep import sweep_gait as do_sweep
+
+    out_dir = out if out is not None else Path("runs") / f"sweep-gait-{_time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        cfg = GaitSweepConfig(
+            variants=parse_variants(variant), policies=parse_policies(policies), scenario=scenario, clock=clock,
+            duration_s=duration, jobs=jobs, out_dir=out_dir,
+        )
+        n = len(gait_scenarios(cfg))  # every variant is validated before any run
+    except SweepError as exc:
+        _fail(str(exc))
+    with _sweep_progress(not json_) as prog:
+        task = prog.add_task("sweep-gait", total=n)
+
+        def start(v: str, p: str) -> None:
+            prog.update(task, description=f"{v} / {p}")
+
+        def done(r: dict[str, Any]) -> None:
+            prog.advance(task)
+            verdict = "pass" if r["pass"] else "FAIL: " + ", ".join(r["failed"])
+            prog.console.print(
+                f"{r['variant']} / {r['policy']}: {verdict}  ({r['run_dir']})", soft_wrap=True, markup=False,
+                highlight=False,
+            )
+
+        try:
+            res = do_sweep(cfg, on_start=start, on_done=done)
+        except KeyboardInterrupt:
+            typer.echo(f"sweep-gait: interrupted; runs so far in {out_dir / 'sweep.json'}", err=True)
+            raise typer.Exit(130) from None
+        prog.update(task, description="sweep-gait done")
+    if json_:
+        typer.echo(json.dumps(res, indent=2))
+    else:
+        typer.echo(res["table_md"])
+        n_pass = sum(1 for r in res["rows"] if r["pass"])
+        typer.echo(f"\n{n_pass} of {len(res['rows'])} runs pass; sweep.json, table.md: {out_dir}")
+    if any(r["rc"] != 0 for r in res["rows"]):
+        raise typer.Exit(1)
+
+
 def main() -> None:  # pragma: no cover
     app()
 
