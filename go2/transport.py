@@ -675,7 +675,8 @@ class SimLink(_Link):
                 self._zenoh.publisher(self.keys.lowstate, realtime=True) if cfg.transport == "zenoh" else None
             )
             self._pub_truth = self._zenoh.publisher(self.keys.truth, realtime=False)
-            self._pub_footholds = self._zenoh.publisher(self.keys.footholds, realtime=False)
+            # Footholds on the state's priority and express, so they keep their order with the states.
+            self._pub_footholds = self._zenoh.publisher(self.keys.footholds, realtime=True)
         except BaseException:
             self.close()
             raise

@@ -16,10 +16,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import orjson
+
 from go2 import wire
 from go2.constants import CONTROL_DT
 from go2.mcaplog import McapLog
-from go2.procinfo import StopOnSignals, peak_rss_mb
+from go2.procinfo import StopOnSignals, peak_rss_mb, quiet_gc
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink, fault_config_for
 from sim_server.sim import Go2Sim
@@ -91,19 +93,25 @@ def run_sim(opts: SimOptions) -> SimResult:
 
         def publish(state: wire.State) -> None:
             nonlocal last_footholds_t, last_footholds_n
-            link.send_state(wire.encode_state(state))
-            truth = sim.truth()
-            if truth_log is not None:
-                truth_log.write("/sim/truth", sim.t, truth)
-            if opts.publish_truth:
-                link.publish_truth(json.dumps(truth).encode())
+            t = sim.t
+            # Footholds first, on the state's priority: Zenoh keeps their order, so the controller
+            # sees a peg that appeared at this tick together with this tick's state (a lockstep run
+            # is then repeatable tick for tick, footholds included).
             n_vis = len(sim.visible_pegs)
-            if sim.t - last_footholds_t >= FOOTHOLDS_PERIOD_S - 1e-9 or n_vis != last_footholds_n:
+            if t - last_footholds_t >= FOOTHOLDS_PERIOD_S - 1e-9 or n_vis != last_footholds_n:
                 fh = sim.footholds()
                 link.publish_footholds(json.dumps(fh).encode())
                 if truth_log is not None and n_vis != last_footholds_n:
-                    truth_log.write("/terrain/footholds", sim.t, fh)
-                last_footholds_t, last_footholds_n = sim.t, n_vis
+                    truth_log.write("/terrain/footholds", t, fh)
+                last_footholds_t, last_footholds_n = t, n_vis
+            link.send_state(wire.encode_state(state))
+            truth = sim.truth()
+            if truth_log is not None:
+                truth_log.write("/sim/truth", t, truth)
+            if opts.publish_truth:
+                # orjson: the same JSON values as json.dumps (shortest round-trip floats), compact,
+                # ~10x faster; NaN/inf as null, as in truth.mcap.
+                link.publish_truth(orjson.dumps(truth))
 
         state = sim.state()
         publish(state)
@@ -124,6 +132,7 @@ def run_sim(opts: SimOptions) -> SimResult:
             if isinstance(cmd, wire.Command):
                 sim.apply_command(cmd)
                 started = True
+        quiet_gc()
         wall0 = time.monotonic()
         if started:
             if opts.clock == "lockstep":

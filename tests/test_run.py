@@ -75,6 +75,23 @@ def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:
     assert digests[0] == digests[1]
 
 
+def test_lockstep_gait_with_appearing_pegs_is_repeatable(tmp_path: Path) -> None:
+    """The pegs course's first step (pegs rising at 3-5.5 s, the first lift at ~8 s), twice: the
+    footholds reach the controller in order with the states, so both runs command the same bytes
+    and the simulator's truth is identical."""
+    digests, cmds = [], []
+    for k in range(2):
+        out = tmp_path / f"g{k}"
+        res = _run(out, "--scenario", "pegs", "--policy", "vbl", "--duration", "10")
+        assert res.returncode == 0, res.stdout + res.stderr
+        digests.append(_truth_digest(out / "truth.mcap"))
+        cmds.append([m["raw"] for _, _, m in read_messages(out / "run.mcap", ["/lowcmd"])])
+        assert [m for _, _, m in read_messages(out / "run.mcap", ["/footholds"])], "no footholds logged"
+    assert len(cmds[0]) >= 4900
+    assert cmds[0] == cmds[1]
+    assert digests[0] == digests[1]
+
+
 def test_ctrl_c_stops_both_processes_and_keeps_logs(tmp_path: Path) -> None:
     out = tmp_path / "int"
     p = subprocess.Popen(
