@@ -43,9 +43,8 @@ import zlib
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import can
 import zenoh
 
 __all__ = [
@@ -457,11 +456,22 @@ def resolve_can_interface(cfg: LinkConfig) -> tuple[str, str]:
     return iface, cfg.can_channel
 
 
+if TYPE_CHECKING:
+    import can
+
+
+def _can() -> Any:
+    """python-can, imported on first use: only CAN links need it (~4 MB the controller saves)."""
+    import can  # noqa: PLC0415
+
+    return can
+
+
 def _open_can_bus(cfg: LinkConfig) -> can.BusABC:
     iface, channel = resolve_can_interface(cfg)
     try:
         if iface == "udp_multicast":
-            bus = can.Bus(interface="udp_multicast", channel=channel, port=cfg.can_port, fd=False)
+            bus = _can().Bus(interface="udp_multicast", channel=channel, port=cfg.can_port, fd=False)
             # A bigger socket buffer absorbs bursts while the process is busy (private attribute of
             # python-can's bus; skipped if it moves).
             sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
@@ -469,7 +479,7 @@ def _open_can_bus(cfg: LinkConfig) -> can.BusABC:
                 with contextlib.suppress(OSError):
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _CAN_RCVBUF_BYTES)
             return bus
-        return can.Bus(interface="socketcan", channel=channel, receive_own_messages=False, fd=False)
+        return _can().Bus(interface="socketcan", channel=channel, receive_own_messages=False, fd=False)
     except Exception as exc:
         raise TransportError(
             f"can: cannot open interface {iface!r} channel {channel!r}"
@@ -489,7 +499,7 @@ class _CanSide:
     def send(self, payload: bytes) -> None:
         for can_id, data in split_records(payload):
             ext = bool(can_id & _CAN_EFF_FLAG)
-            msg = can.Message(
+            msg = _can().Message(
                 arbitration_id=can_id & (_CAN_EFF_MASK if ext else _CAN_SFF_MASK),
                 data=data,
                 is_extended_id=ext,
@@ -497,7 +507,7 @@ class _CanSide:
             )
             try:
                 self.bus.send(msg)
-            except can.CanError as exc:
+            except _can().CanError as exc:
                 raise TransportError(f"can: send of frame {can_id:#x} failed: {_one_line(exc)}") from None
 
     def _take(self, msg: can.Message) -> None:
@@ -509,7 +519,7 @@ class _CanSide:
     def _recv_frame(self, timeout_s: float) -> can.Message | None:
         try:
             return self.bus.recv(timeout=timeout_s)
-        except can.CanError as exc:
+        except _can().CanError as exc:
             raise TransportError(f"can: receive failed: {_one_line(exc)}") from None
 
     def recv(self, timeout_s: float) -> bytes | None:
