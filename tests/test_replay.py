@@ -54,7 +54,10 @@ def test_replay_cli_json(stand_run: Path) -> None:
         timeout=120,
     )
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout)["zero_difference"] is True
+    d = json.loads(out.stdout)
+    assert d["zero_difference"] is True
+    # the in-process step timing of every replayed tick (issue 3's per-tick figure)
+    assert 0.0 < d["step_us_p50"] <= d["step_us_p99"] <= d["step_us_max"]
 
 
 def test_replay_refuses_a_truth_log(stand_run: Path) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import base64
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +31,7 @@ class ReplayResult:
     logged_policy: str
     max_abs_diff: dict[str, float]  # per command field, over all ticks and motors
     identical_commands: int  # ticks whose command fields equal the logged ones bit for bit
+    step_us: np.ndarray | None = None  # per tick: state bytes decoded -> controller step -> command encoded
 
     def to_dict(self) -> dict:
         return {
@@ -39,10 +41,27 @@ class ReplayResult:
             "max_abs_diff": self.max_abs_diff,
             "identical_commands": self.identical_commands,
             "zero_difference": all(v == 0.0 for v in self.max_abs_diff.values()),
+            **self.timing(),
+        }
+
+    def timing(self) -> dict:
+        """Per-tick time of the controller's work in process (no transport, no log): the median,
+        99th percentile and largest of decode state -> ``Controller.step`` -> encode command [µs]."""
+        if self.step_us is None or len(self.step_us) == 0:
+            return {}
+        x = self.step_us
+        return {
+            "step_us_p50": float(np.percentile(x, 50)),
+            "step_us_p99": float(np.percentile(x, 99)),
+            "step_us_max": float(x.max()),
         }
 
 
-def replay(log_path: str | Path, policy: str | None = None, max_ticks: int | None = None) -> ReplayResult:
+def replay(
+    log_path: str | Path, policy: str | None = None, max_ticks: int | None = None, models_dir: Path | None = None
+) -> ReplayResult:
+    """Replay ``log_path``'s states through a fresh controller (``policy``: the logged one by
+    default; ``nn`` takes ``models_dir`` or the shipped networks) and compare the commands."""
     from controller.core import Controller, ControllerConfig
 
     meta = read_metadata(log_path)
@@ -54,7 +73,10 @@ def replay(log_path: str | Path, policy: str | None = None, max_ticks: int | Non
         raise LogError(f"log {str(log_path)!r}: its scenario metadata is invalid: {exc}") from None
     logged_policy = meta["policy"]
     use = policy or logged_policy
-    ctrl = Controller(ControllerConfig.for_scenario(sc, use))
+    from controller.main import SHIPPED_MODELS_DIR
+
+    ctrl = Controller(ControllerConfig.for_scenario(sc, use, models_dir=models_dir or SHIPPED_MODELS_DIR))
+    step_s: list[float] = []
     footholds: bytes | None = None
     pending: wire.Command | None = None
     diffs = {f: 0.0 for f in FIELDS}
@@ -65,11 +87,14 @@ def replay(log_path: str | Path, policy: str | None = None, max_ticks: int | Non
         elif topic == "/lowstate":
             if max_ticks is not None and ticks >= max_ticks:
                 break
-            st = wire.decode_state(base64.b64decode(msg["raw"]))
+            raw = base64.b64decode(msg["raw"])
+            t0 = time.perf_counter()
+            st = wire.decode_state(raw)
             jc, _info = ctrl.step(st, footholds)
-            pending = wire.quantise_command(
-                wire.Command(seq=0, ack=st.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
-            )
+            cmd = wire.Command(seq=0, ack=st.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
+            wire.encode_command(cmd)
+            step_s.append(time.perf_counter() - t0)
+            pending = wire.quantise_command(cmd)
         elif topic == "/lowcmd" and pending is not None:
             logged = wire.decode_command(base64.b64decode(msg["raw"]))
             same = True
@@ -83,5 +108,10 @@ def replay(log_path: str | Path, policy: str | None = None, max_ticks: int | Non
     if ticks == 0:
         raise LogError(f"log {str(log_path)!r}: no state/command pairs to replay")
     return ReplayResult(
-        ticks=ticks, policy=use, logged_policy=logged_policy, max_abs_diff=diffs, identical_commands=identical
+        ticks=ticks,
+        policy=use,
+        logged_policy=logged_policy,
+        max_abs_diff=diffs,
+        identical_commands=identical,
+        step_us=np.asarray(step_s) * 1e6,
     )
