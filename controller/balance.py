@@ -484,6 +484,12 @@ class BalanceController:
         )
         return jc, out
 
+    def shift_height_reference(self, dz: float) -> None:
+        """Move the held CoM height reference by dz [m]: the estimate was corrected by dz (the
+        body itself did not move), so the reference moves with it."""
+        if self.mem.z_d is not None:
+            self.mem.z_d += float(dz)
+
     def _held_forces(
         self, e: np.ndarray, support: np.ndarray, held: LtiModel
     ) -> tuple[np.ndarray | None, np.ndarray, QPResult | None, str]:

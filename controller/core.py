@@ -361,12 +361,15 @@ class Controller:
         except gaitseq.GaitError:
             mem.footholds_errors += 1
 
-    def _gait_events(self, s_old, s_new, info: dict[str, dict]) -> None:  # type: ignore[no-untyped-def]
-        """Gait logs (``/gait/step``, ``/gait/wait``, ``/gait/touchdown``) and, after a step's
-        touchdown, the base height correction from the known foothold heights (``/gait/correction``)."""
+    def _gait_events(self, s_old, s_new, info: dict[str, dict], ev: ScheduleEvents) -> float:  # type: ignore[no-untyped-def]
+        """Gait logs (``/gait/step``, ``/gait/wait``, ``/gait/touchdown``) and the base height
+        corrections from the known foothold heights (``/gait/correction``): after a step's
+        touchdown, and once the robot has stood up on its start footholds. Returns the start
+        correction [m] (0 if none), which the caller also applies to the teacher's height
+        reference: the body did not move, only its estimate."""
         gcfg = self.cfg.gait
         if gcfg is None:
-            return
+            return 0.0
         t = self.mem.t
         if s_new.step is not None and s_new.step is not s_old.step:
             info["/gait/step"] = s_new.step.to_log(t)
@@ -376,7 +379,8 @@ class Controller:
         self.mem.touchdown_queue.extend(gaitseq.touchdowns(s_old, s_new))
         if self.mem.touchdown_queue:
             info["/gait/touchdown"] = {"t": t, **self.mem.touchdown_queue.pop(0)}
-        dz = gaitseq.height_correction(gcfg, s_old, s_new)
+        dz_start = gaitseq.start_height_correction(gcfg, s_old, s_new, ev, self.mem.footholds)
+        dz = gaitseq.height_correction(gcfg, s_old, s_new) + dz_start
         if dz != 0.0 and self.estimator is not None:
             from dataclasses import replace as _replace  # noqa: PLC0415
 
@@ -384,7 +388,9 @@ class Controller:
             x = es.x.copy()
             x[[2, 8, 11, 14, 17]] += dz  # base z and the four feet's z (x = p, v, feet × 4)
             self.estimator.state = _replace(es, x=x)
-            info["/gait/correction"] = {"t": t, "dz_m": round(dz, 6), "step": s_new.steps_done}
+            info["/gait/correction"] = {"t": t, "dz_m": round(dz, 6), "step": s_new.steps_done,
+                                        "start": dz_start != 0.0}
+        return dz_start
 
     def _finish_payload_window(self, ms: ModelState) -> None:
         mem = self.mem
@@ -439,7 +445,7 @@ class Controller:
         if s_new.phase != s_old.phase:
             mem.phase_log.append((t, s_new.phase.value, s_new.why))
         mem.schedule = s_new
-        self._gait_events(s_old, s_new, info)
+        dz_start = self._gait_events(s_old, s_new, info, ev)
         self._switch(plan.mode, s_new.why)
         if plan.payload_window:
             mem.payload_acc = accumulate(
@@ -484,6 +490,8 @@ class Controller:
         if self.collector is not None:  # collect mode: the segment's target and held model
             plan, held = self.collector.before_tick(plan, ms, body, self.teacher.mem, info)
         jc, out = self.teacher.tick(plan, ms, body, st.q, st.dq, held)
+        if dz_start != 0.0:
+            self.teacher.shift_height_reference(dz_start)
         self._log_balance(info, plan, out)
         if self.collector is not None:
             self.collector.after_tick(plan, out, info)

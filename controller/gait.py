@@ -118,7 +118,10 @@ class GaitConfig:
     hold_s the transfer takes; tie_m [m]: lag difference under which the diagonals simply
     alternate; max_steps: steps to take (None: as long as footholds come); foot_radius_m:
     foot sphere radius [m]; z_correction_max_m: largest base height correction [m] taken
-    from one touchdown (0: no correction); rolling_odometry: the estimator's leg odometry
+    from one touchdown (0: no correction); z_start_correction_max_m: the same for the correction
+    when the robot has stood up on its start footholds [m], taken only from
+    ``z_start_correction_min_m`` [m] on (the estimator's own start on flat ground is within a
+    few mm, left to the touchdown corrections); rolling_odometry: the estimator's leg odometry
     accounts for the feet's rolling (:class:`RollingFeet`); touchdown_light_n [N],
     touchdown_light_s [s]: a lowering foot whose measured force, low-passed with this time
     constant, exceeds this light force has touched down too (besides a measured force above
@@ -141,6 +144,8 @@ class GaitConfig:
     max_steps: int | None = None
     foot_radius_m: float = FOOT_RADIUS
     z_correction_max_m: float = 0.02
+    z_start_correction_max_m: float = 0.10
+    z_start_correction_min_m: float = 0.005
     rolling_odometry: bool = True
     touchdown_light_n: float = 1.5
     touchdown_light_s: float = 0.02
@@ -151,7 +156,9 @@ class GaitConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0.0):
                 raise GaitError(f"gait.{name}: {v!r} is not allowed (needs a finite value > 0 m)")
-        for name in ("tie_m", "z_correction_max_m", "touchdown_light_n", "touchdown_light_s"):
+        for name in ("tie_m", "z_correction_max_m", "z_start_correction_max_m", "z_start_correction_min_m",
+                     "touchdown_light_n",
+                     "touchdown_light_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
                 raise GaitError(f"gait.{name}: {v!r} is not allowed (needs a finite value >= 0)")
@@ -442,6 +449,11 @@ def plan_step(cfg: GaitConfig, s: GaitState, ev: ScheduleEvents, pegs: tuple[Peg
     for leg in legs:
         home = np.asarray(nominal_foot_xy(LEGS[leg])) + np.array([cfg.step_length_m, 0.0])
         nom = base_xy + Rz @ home
+        # Sideways the foot keeps its own line: the planned body is offset sideways when the CoM
+        # target stops short on a skewed support diagonal (jittered pegs), and a target that
+        # followed it missed the next peg of that line (pegs.jitter_m = 0.03).
+        side = Rz[:, 1]
+        nom = nom + side * float(side @ (ev.p_contact_world[leg][:2] - nom))
         nominal.append(nom)
         peg, why = choose_foothold(cfg, leg, nom, pegs, p_base_plan, ev.R_world_base, exclude)
         if peg is None:
@@ -775,6 +787,23 @@ def height_correction(cfg: GaitConfig, s_old: GaitState, s_new: GaitState) -> fl
     return float(np.clip(np.mean(dz), -cfg.z_correction_max_m, cfg.z_correction_max_m))
 
 
+def start_height_correction(
+    cfg: GaitConfig, s_old: GaitState, s_new: GaitState, ev: ScheduleEvents, pegs: tuple[Peg, ...]
+) -> float:
+    """Base height correction [m] when the robot has stood up (STAND_UP → SETTLE; 0 otherwise):
+    the mean of (foothold top − estimated contact height) over the feet standing on a known
+    foothold, clamped to ±``z_start_correction_max_m``. The estimator starts from the ground
+    at z = 0; on a course whose pegs stand 3 cm high the feet start 3 cm up, and without this the
+    first step lowered its feet 3 cm above their pegs and never touched down."""
+    if cfg.z_start_correction_max_m <= 0.0 or s_old.phase != Phase.STAND_UP or s_new.phase != Phase.SETTLE:
+        return 0.0
+    by_id = {p.id: p for p in pegs}
+    dz = [by_id[i].z - float(ev.p_contact_world[leg][2]) for leg, i in enumerate(s_new.on_peg) if i in by_id]
+    if not dz or abs(float(np.mean(dz))) < cfg.z_start_correction_min_m:
+        return 0.0
+    return float(np.clip(np.mean(dz), -cfg.z_start_correction_max_m, cfg.z_start_correction_max_m))
+
+
 __all__ = [
     "STEP_TIMING",
     "GaitConfig",
@@ -795,6 +824,7 @@ __all__ = [
     "parse_footholds",
     "plan",
     "plan_step",
+    "start_height_correction",
     "step",
     "swing_point",
     "touchdowns",
