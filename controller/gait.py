@@ -134,10 +134,12 @@ class GaitConfig:
     line_frac: float = 0.5
     line_frac_min: float = 0.3
     line_frac_max: float = 0.7
-    # Footholds are jittered about the course (up to 0.05 m) and the planned body follows the last
-    # ones: 0.06 m left a peg 3 cm off line out of reach of the search, and the robot waited for ever.
-    # Consecutive pegs of one leg are 2 step lengths (0.2 m) apart, so 0.09 m cannot take a wrong one.
-    capture_m: float = 0.09
+    # Footholds are jittered about the course (up to 0.05 m) and the planned body lags when the CoM
+    # advance limit clips a skewed shift: 0.06 m left the next peg of a foot out of reach of the
+    # search (pegs.jitter_m = 0.03: 0.095 m seen) and the robot waited for ever. Consecutive pegs of
+    # one leg are 2 step lengths (0.2 m) apart and the foot's own peg is excluded, so 0.10 m cannot
+    # take a wrong one.
+    capture_m: float = 0.10
     reach_frac: float = 0.95
     transfer_frac: float = 0.8
     tie_m: float = 0.02

@@ -170,8 +170,12 @@ def test_choose_foothold_closest_reachable_excluded_and_unreachable() -> None:
     assert p == nearer and why == ""
     p, _ = gait.choose_foothold(cfg, leg, nominal, (near, own, nearer), base, np.eye(3), {11})
     assert p == near  # an excluded (occupied) foothold is skipped
-    p, why = gait.choose_foothold(cfg, leg, nominal, (own,), base, np.eye(3), set())
-    assert p is None and "no foothold within 0.09 m" in why
+    # The foot's own peg (a step behind) is excluded as occupied; nothing else within capture.
+    p, why = gait.choose_foothold(cfg, leg, nominal, (own,), base, np.eye(3), {own.id})
+    assert p is None and "no foothold within 0.1 m" in why
+    far_behind = Peg(2, 0.293 - 0.11, 0.142, 0.0, 0.04)
+    p, why = gait.choose_foothold(cfg, leg, nominal, (far_behind,), base, np.eye(3), set())
+    assert p is None and "no foothold within 0.1 m" in why
     # In capture range but out of the leg's reach at the planned body pose.
     far_cfg = GaitConfig(capture_m=0.6)
     far = Peg(12, 0.75, 0.142, 0.0, 0.04)
