@@ -16,6 +16,7 @@ from trainer.certificate import (
     CertificateError,
     Conditioning,
     _nn_spec,
+    _solve_conditioned,
     _solve_in,
     ellipsoid_bounds,
     equilibrated_min_eig,
@@ -30,7 +31,9 @@ from trainer.certificate import (
     sample_ellipsoid,
     scale_system,
     sector_alpha,
+    sector_vertex_radius,
     solve_certificate,
+    spectral_radius,
     stack_operator,
     vbar_from_scale,
     zoh,
@@ -441,24 +444,12 @@ def test_go2_infeasible_sector_and_unstable_network_are_reported() -> None:
     assert "spectral radius" in cert.reason and cert.attempts == []
 
 
-def test_admm_ql_step_conditioning_keeps_the_optimum() -> None:
-    """trainer.admm.ql_step solves in conditioned coordinates; its optimum equals the one of the
-    SDP written directly in the scaled coordinates (same objective, same constraints)."""
+def _direct_ql(sysx, W, v_bar, Y, cfg):
+    """The (Q, L) SDP of trainer.admm written directly in the scaled coordinates (pendulum sizes):
+    (optimal value, objective function of (Q1, q2, L), the linear rows)."""
     import cvxpy as cp
 
-    from trainer.admm import AdmmConfig, ql_step
-
-    Ad, Bd, K = _pendulum()
-    pol = _imitating_policy(K)
-    sysx = scale_system(Ad, Bd, pol.e_scale, pol.du_scale, None, H_BOX)
-    W = (pol.W1, pol.W2, pol.W3)
-    v_bar = vbar_from_scale(pol.W1, pol.W2, sysx.x_box, 0.25)
     Nt = stack_operator(loop_transform(operator_form(*W), sector_alpha(v_bar)))
-    Y = 0.01 * np.random.default_rng(4).normal(size=Nt.shape)
-    cfg = AdmmConfig(rho=10.0, eta_roa=1.0, solvers=("CLARABEL",))
-    ql = ql_step(sysx, W, v_bar, Y, cfg)
-    assert not isinstance(ql, dict), ql
-    # the direct formulation
     Q1 = cp.Variable((2, 2), symmetric=True)
     q2 = cp.Variable(8)
     L = cp.Variable(Nt.shape)
@@ -468,7 +459,7 @@ def test_admm_ql_step_conditioning_keeps_the_optimum() -> None:
                  [np.zeros((8, 2)), cp.diag(q2), (sysx.B_x @ L[:1, 2:]).T, L[1:, 2:].T],
                  [sysx.A_x @ Q1 + sysx.B_x @ L[:1, :2], sysx.B_x @ L[:1, 2:], Q1, np.zeros((2, 8))],
                  [L[1:, :2], L[1:, 2:], np.zeros((8, 2)), cp.diag(q2)]])
-    rows = np.vstack([sysx.H_x, pol.W1 / v_bar[:4, None]])
+    rows = np.vstack([sysx.H_x, W[0] / v_bar[:4, None]])
     obj = cfg.eta_roa * cp.log_det(Q1) - cp.sum(cp.multiply(Y, R)) - cfg.rho / 2 * cp.sum_squares(R)
     prob = cp.Problem(cp.Maximize(obj), [0.5 * (M + M.T) >> cfg.margin * np.eye(20),
                                          cp.sum(cp.multiply(rows @ Q1, rows), axis=1) <= 1])
@@ -479,7 +470,77 @@ def test_admm_ql_step_conditioning_keeps_the_optimum() -> None:
         Rv = Nt @ scipy.linalg.block_diag(Q1v, np.diag(q2v)) - Lv
         return cfg.eta_roa * np.linalg.slogdet(Q1v)[1] - np.sum(Y * Rv) - cfg.rho / 2 * np.sum(Rv**2)
 
-    assert objective(ql.Q1, ql.q2, ql.L) == pytest.approx(prob.value, abs=1e-4)
-    assert ql.logdet_Q1 == pytest.approx(np.linalg.slogdet(Q1.value)[1], abs=1e-3)
+    return prob.value, Q1.value, objective, rows
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_admm_ql_step_conditioning_keeps_the_optimum(sign: float) -> None:
+    """trainer.admm.ql_step solves in conditioned coordinates, with the residual R̃ = Ñ_c Q̃ − L̃ as
+    its variable; its optimum equals the one of the SDP written directly in the scaled coordinates
+    (same objective, same constraints). sign = -1: a network whose linearisation destabilises the
+    pendulum, so no Lyapunov start exists and the step starts from the identity via the capped
+    presolve (the path the Go2 bench's first step takes)."""
+    from trainer.admm import PRESOLVE_ITERS, AdmmConfig, ql_step
+
+    Ad, Bd, K = _pendulum()
+    pol = _imitating_policy(K, sign)
+    sysx = scale_system(Ad, Bd, pol.e_scale, pol.du_scale, None, H_BOX)
+    W = (pol.W1, pol.W2, pol.W3)
+    v_bar = vbar_from_scale(pol.W1, pol.W2, sysx.x_box, 0.25)
+    Y = 0.01 * np.random.default_rng(4).normal(size=(9, 10))
+    cfg = AdmmConfig(rho=10.0, eta_roa=1.0, solvers=("CLARABEL",))
+    ql = ql_step(sysx, W, v_bar, Y, cfg)
+    assert not isinstance(ql, dict), ql
+    assert ql.status == "optimal" and ql.solver == "CLARABEL"
+    value, Q1_direct, objective, rows = _direct_ql(sysx, W, v_bar, Y, cfg)
+    # the same optimum; for sign = -1 the direct solve (unconditioned, also "optimal") stops 8e-4
+    # below the feasible point ql_step returns, which two solves reproduce to 1e-9
+    assert value - 1e-4 <= objective(ql.Q1, ql.q2, ql.L) <= value + 2e-3
+    assert ql.logdet_Q1 == pytest.approx(np.linalg.slogdet(Q1_direct)[1], abs=1e-2)
     assert np.all(np.einsum("ij,jk,ik->i", rows, ql.Q1, rows) <= 1 + 1e-6)
     assert equilibrated_min_eig(lmi_matrix(sysx.A_x, sysx.B_x, ql.Q1, ql.q2, ql.L)) > 0  # feasible as mapped back
+    pre = [a for a in ql.attempts if a.get("purpose", "").startswith("coordinates")]
+    if sign < 0:  # the capped presolve ran, is recorded, and only gave the coordinates
+        assert spectral_radius(sysx.A_x + sysx.B_x @ pol.W3 @ pol.W2 @ pol.W1) >= 1
+        assert len(pre) == 1 and pre[0]["iterations"] <= PRESOLVE_ITERS and pre[0]["transform"] == "identity"
+        assert ql.attempts[-1]["transform"] == "presolve" and "purpose" not in ql.attempts[-1]
+    # again from the answer recentred (the later macro-iterations): one solve, the same optimum
+    again = ql_step(sysx, W, v_bar, Y, cfg, prev=ql)
+    assert not isinstance(again, dict) and again.status == "optimal" and len(again.attempts) == 1
+    assert objective(again.Q1, again.q2, again.L) == pytest.approx(objective(ql.Q1, ql.q2, ql.L), abs=1e-6)
+
+
+def test_phase1_first_keeps_the_optimum_and_skips_infeasible_logdet() -> None:
+    """_solve_conditioned(phase1_first=True), the order solve_certificate uses from a Lyapunov
+    start where a sector-vertex loop is unstable: on feasible v̄ scales the same log det Q1 as the
+    log-det-first order; where phase 1 finds t* <= 0 (no point with LMI ≻ 0) the log-det SDP is not
+    solved and the answer says infeasible, as the log-det-first order concludes after its failed
+    solve."""
+    Ad, Bd, K = _pendulum()
+    pol = _imitating_policy(K)
+    sysx = scale_system(Ad, Bd, pol.e_scale, pol.du_scale, None, H_BOX)
+    W = (pol.W1, pol.W2, pol.W3)
+    A_lin = sysx.A_x + sysx.B_x @ pol.W3 @ pol.W2 @ pol.W1
+    for s in (0.25, 1.0):
+        v_bar = vbar_from_scale(pol.W1, pol.W2, sysx.x_box, s)
+        spec = _nn_spec(sysx, W, v_bar)
+        lyap = lyapunov_conditioning(A_lin, spec.rows(), 1.0 / v_bar)
+        old = _solve_conditioned(spec, 1e-6, ("CLARABEL",), lyap)
+        new = _solve_conditioned(spec, 1e-6, ("CLARABEL",), lyap, phase1_first=True)
+        assert old["status"] == new["status"] == "optimal", (s, old["attempts"], new["attempts"])
+        assert new["attempts"][0]["objective"] == "margin" and new["phase1_t"] > 1e-6
+        assert new["logdet"] == pytest.approx(old["logdet"], abs=1e-3)
+        # a certified v̄ has every sector-vertex loop stable (V decreases along each of them)
+        assert sector_vertex_radius(sysx.A_x, sysx.B_x, W, v_bar) < 1.0
+    v_bar = vbar_from_scale(pol.W1, pol.W2, sysx.x_box, 4.0)  # sectors too wide
+    assert sector_vertex_radius(sysx.A_x, sysx.B_x, W, v_bar) >= 1.0  # what makes solve_certificate go phase 1 first
+    spec = _nn_spec(sysx, W, v_bar)
+    lyap = lyapunov_conditioning(A_lin, spec.rows(), 1.0 / v_bar)
+    old = _solve_conditioned(spec, 1e-6, ("CLARABEL",), lyap)
+    new = _solve_conditioned(spec, 1e-6, ("CLARABEL",), lyap, phase1_first=True)
+    assert old["status"] != "optimal" and old["phase1_t"] <= 0
+    assert new["status"] == "infeasible" and "Q1" not in new and new["logdet_solved"] is False
+    assert [a["objective"] for a in new["attempts"]] == ["margin"] and new["phase1_t"] == old["phase1_t"]
+    cert = solve_certificate(Ad, Bd, pol, h=H_BOX, scales=(4.0,), n_verify=200)
+    assert not cert.feasible and cert.status == "infeasible" and cert.Q1 is None
+    assert cert.reason.startswith("LMI infeasible: phase-1") and "log-det SDP not solved" in cert.reason

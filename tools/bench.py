@@ -329,6 +329,10 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
         ds.nominal.A_d, ds.nominal.B_d, x, y, ds.x_val, ds.y_val, w, acfg, e_scale=ds.e_scale, du_scale=ds.du_scale
     )
     per_iter = [float(row["seconds"]) for row in res.log]
+    sdp = ", ".join(
+        f"{row['status']} ({row['solver']}, {row.get('sdp_solves', 1)} solve(s), {row['sdp_seconds']:.1f} s)"
+        for row in res.log
+    )
     # certify_s: the certificate of the shipped rflh network (the one a user re-derives), at the v-bar
     # scale grid that `ultraslow certify` settles on for it, so the figure is one real SDP search.
     from controller.nn_policy import TanhPolicy, load_model
@@ -351,7 +355,8 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
         "certify_s": certify_s,
         "_trainer": {
             "how": f"{n} samples of a teacher collect log, 10 Adam epochs per macro-iteration, 2 macro-iterations "
-            f"(median of their seconds, Adam + (Q, L) SDP); certify = solve_certificate of {what} over v-bar "
+            f"(median of their seconds, Adam + (Q, L) SDP; SDP steps: {sdp}; the initial (Q, L) step, not counted, "
+            f"{res.init.get('seconds', float('nan')):.1f} s); certify = solve_certificate of {what} over v-bar "
             f"scales 0.0055/0.0028/0.0014 incl. verification; feasible: {cert.feasible} ({cert.reason or cert.status})",
             "target": "<= 5 s (paper: ~20 s in MATLAB)",
         },

@@ -34,6 +34,7 @@ import torch
 from controller.nn_policy import TanhPolicy
 from go2.constants import N_E, SAFETY_BOX
 from trainer.certificate import (
+    _NO_POINT,
     DEFAULT_SCALES,
     OPTIMAL,
     Certificate,
@@ -42,10 +43,12 @@ from trainer.certificate import (
     ScaledSystem,
     _nn_spec,
     _solve_conditioned,
+    _Spec,
     cp_lmi,
     lyapunov_conditioning,
     recentred_conditioning,
     scale_system,
+    sector_vertex_radius,
     solve_certificate,
     solve_problem,
     stack_operator,
@@ -56,6 +59,12 @@ from trainer.network import TrainError, Weights, _check_xy, _progress, mse, tran
 
 #: Statuses whose (Q, L) the ADMM step may use (the final certificate demands "optimal").
 USABLE = (OPTIMAL, "optimal_inaccurate")
+#: Iteration cap of the (Q, L) presolve whose last iterate only gives coordinates (``ql_step``):
+#: on the Go2 bench's first step, 15 Clarabel iterations from the 1/v̄ start moved q2 from ~0.05
+#: to 5–40, enough for the full solve from there (76 iterations in all; a cap of 8: 63, of 20: 55).
+#: Clarabel's own failure came at ~23 iterations, and a cap of 25 hit it (no point, then SCS,
+#: 104 s); a presolve without a point is repeated once with a third of the cap.
+PRESOLVE_ITERS = 15
 
 
 class AdmmError(TrainError):
@@ -120,6 +129,7 @@ class _QL:
     solver: str
     logdet_Q1: float
     seconds: float
+    attempts: list[dict] = field(default_factory=list)  # every solve of the step, in order
 
     @property
     def Q(self) -> np.ndarray:
@@ -127,28 +137,96 @@ class _QL:
 
 
 def _start_conditioning(
-    sysx: ScaledSystem, W: Weights, v_bar: np.ndarray, prev: _QL | None, cfg: AdmmConfig
-) -> Conditioning:
-    """Solve coordinates of the (Q, L) step (``trainer.certificate.Conditioning``): the previous
-    (Q1, q2) recentred; for the first step the certificate SDP (L = ÑQ, a restriction of this one)
-    from the Lyapunov transform of the linearised loop, recentred on its point when it has one
-    (seconds with Clarabel, where the first step alone fell back to SCS for ~80 s on the Go2
-    model); else that Lyapunov transform; else the identity."""
+    sysx: ScaledSystem, spec: _Spec, W: Weights, v_bar: np.ndarray, prev: _QL | None, cfg: AdmmConfig
+) -> tuple[Conditioning, list[dict]]:
+    """Solve coordinates of the (Q, L) step (``trainer.certificate.Conditioning``) and the solves
+    spent on them: the previous (Q1, q2) recentred; for the first step the certificate SDP (L = ÑQ,
+    a restriction of this one) from the Lyapunov transform of the linearised loop, recentred on its
+    point when it has one (seconds with Clarabel, where the first step alone fell back to SCS for
+    ~80 s on the Go2 model) and not tried where a sector-vertex loop is unstable (it is infeasible
+    then, ``sector_vertex_radius``); else that Lyapunov transform; else the identity (kind
+    "identity", "lyapunov": not from a solved point, see ``ql_step``)."""
     if prev is not None and np.all(np.isfinite(prev.Q1)) and np.all(prev.q2 > 0):
-        return recentred_conditioning(prev.Q1, prev.q2)
-    spec = _nn_spec(sysx, W, v_bar)
+        return recentred_conditioning(prev.Q1, prev.q2), []
     try:
         lyap = lyapunov_conditioning(sysx.A_x + sysx.B_x @ W[2] @ W[1] @ W[0], spec.rows(), 1.0 / v_bar)
     except (CertificateError, np.linalg.LinAlgError):
-        return Conditioning(np.eye(sysx.A_x.shape[0]), 1.0 / v_bar, "identity")
+        return Conditioning(np.eye(sysx.A_x.shape[0]), 1.0 / v_bar, "identity"), []
+    if sector_vertex_radius(sysx.A_x, sysx.B_x, W, v_bar) >= 1.0:  # the certificate SDP is infeasible
+        return lyap, []
     res = _solve_conditioned(spec, cfg.margin, cfg.solvers[:1], lyap)
+    attempts = [{**a, "purpose": "start: certificate SDP"} for a in res["attempts"]]
     if "Q1" in res and np.all(np.isfinite(res["Q1"])) and np.all(res["q2"] > 0):
-        return recentred_conditioning(res["Q1"], res["q2"])
-    return lyap
+        return recentred_conditioning(res["Q1"], res["q2"]), attempts
+    return lyap, attempts
+
+
+def _ql_solve_in(
+    spec: _Spec,
+    Y: np.ndarray,
+    cfg: AdmmConfig,
+    cond: Conditioning,
+    solvers: tuple[str, ...],
+    max_iter: int | None = None,
+) -> dict[str, Any]:
+    """One (Q, L) SDP in the coordinates of ``cond`` -> {"status", "solver", "attempts", "cond"},
+    plus "Q1", "q2", "L" (the original scaled coordinates), "Qt", "qt" when the solver left a point.
+    max_iter: iteration cap (``solve_problem``), for a solve whose point only picks coordinates.
+
+    The variable is the residual R̃ = Ñ_c Q̃ − L̃ of the solve coordinates instead of L̃ (a linear
+    bijection, L̃ = Ñ_c Q̃ − R̃, so the same problem): the copy of the residual that cvxpy makes for
+    the penalty is then tied to R̃ alone instead of to Q̃ and L̃ (15 k instead of 36 k nonzeros in
+    the Go2 step's constraint matrix). Why: on the Go2 bench's second step, in the coordinates of
+    the old SCS answer, Clarabel stopped with NumericalError on the L̃ form and reached a point
+    (AlmostSolved, then optimal recentred) on this one; the time per iteration is the same.
+    """
+    cs = spec.conditioned(cond)
+    if cs.lt is None or cs.B is None or cond.d is None:
+        raise AdmmError("(Q, L) SDP: a network spec and channel scales d are required")
+    Nt_c = stack_operator(cs.lt)
+    n_x = cs.A.shape[0]
+    n_u = cs.B.shape[1]
+    n_phi = cs.lt.Nt_vw.shape[0]
+    Ru_i = np.diag(np.concatenate([np.ones(n_u), 1.0 / cond.d]))
+    Rx_i = scipy.linalg.block_diag(cond.Ti, np.diag(1.0 / cond.d))
+    Q1 = cp.Variable((n_x, n_x), symmetric=True)
+    q2 = cp.Variable(n_phi)
+    Q2 = cp.diag(q2)
+    Rt = cp.Variable((n_u + n_phi, n_x + n_phi))
+    Q = cp.bmat([[Q1, np.zeros((n_x, n_phi))], [np.zeros((n_phi, n_x)), Q2]])
+    L = Nt_c @ Q - Rt
+    R = Ru_i @ Rt @ Rx_i.T  # ÑQ − L in the original coordinates
+    M = cp_lmi(cs.A, cs.B, Q1, Q2, L, n_u)
+    rows = cs.rows()
+    cons = [
+        M >> cfg.margin * np.eye(M.shape[0]),
+        cp.sum(cp.multiply(rows @ Q1, rows), axis=1) <= 1.0,
+    ]
+    obj = cfg.eta_roa * cp.log_det(Q1) - cp.sum(cp.multiply(Y, R)) - cfg.rho / 2.0 * cp.sum_squares(R)
+    prob = cp.Problem(cp.Maximize(obj), cons)
+    status, solver, attempts = solve_problem(prob, solvers, max_iter)
+    for a in attempts:
+        a["transform"] = cond.kind
+    out: dict[str, Any] = {"status": status, "solver": solver, "attempts": attempts, "cond": cond}
+    if status in _NO_POINT or Q1.value is None or q2.value is None or Rt.value is None:
+        return out
+    Qt = 0.5 * (Q1.value + Q1.value.T)
+    qt = np.asarray(q2.value, dtype=np.float64)
+    Lt = Nt_c @ scipy.linalg.block_diag(Qt, np.diag(qt)) - np.asarray(Rt.value, dtype=np.float64)
+    out["Qt"], out["qt"] = Qt, qt
+    out["Q1"], out["q2"] = cond.to_original(Qt, qt)
+    out["L"] = Ru_i @ Lt @ Rx_i.T
+    return out
 
 
 def ql_step(
-    sysx: ScaledSystem, W: Weights, v_bar: np.ndarray, Y: np.ndarray, cfg: AdmmConfig, prev: _QL | None = None
+    sysx: ScaledSystem,
+    W: Weights,
+    v_bar: np.ndarray,
+    Y: np.ndarray,
+    cfg: AdmmConfig,
+    prev: _QL | None = None,
+    max_polish: int = 2,
 ) -> _QL | dict:
     """Step (2): the (Q, L) SDP with the network fixed. Returns _QL, or a dict with the failed status.
 
@@ -158,45 +236,79 @@ def ql_step(
     R_x = blkdiag(T, D). The objective is the original one (log det Q1 up to a constant; the
     multiplier and penalty terms on ÑQ − L in the original coordinates), so only the numerics
     change. The returned Q1, q2, L are in the original scaled coordinates.
+
+    Numerics, as ``trainer.certificate._solve_conditioned``: the first solver alone, from
+    coordinates of a solved point (``_start_conditioning``; from a start that is not one, first a
+    ``PRESOLVE_ITERS``-capped solve whose last iterate only gives the coordinates: Clarabel only,
+    an interior-point iterate being centred); a non-optimal answer with a point is re-solved
+    recentred on itself (up to ``max_polish`` times); a failure without a point gets the capped
+    presolve and is tried again; only then the other solvers, from the last point recentred, and a
+    non-optimal point of theirs is polished with the first solver again. Why: on the Go2 bench the
+    objective is nearly flat in q2 (the optimum has q2 ≈ 2e3–1e5 where the 1/v̄ start puts
+    q2 ≈ v̄² ≈ 0.05), Clarabel stopped with NumericalError unless the coordinates were close to the
+    optimum, and each failure fell through to SCS, which ran its 50 000 iterations (~36 s) to an
+    "optimal_inaccurate" point whose LMI had a min eigenvalue of −5e-3. Recentred, Clarabel
+    reaches "optimal" in ~25–30 iterations. The answer kept is the first optimal one, else the
+    last usable one (its status is the one reported); ``attempts`` lists every solve of the step,
+    the capped ones and those for the start marked "purpose".
     """
     t0 = time.perf_counter()
-    cond = _start_conditioning(sysx, W, v_bar, prev, cfg)
     spec = _nn_spec(sysx, W, v_bar)
-    cs = spec.conditioned(cond)
-    Nt_c = stack_operator(cs.lt)
-    n_x = sysx.A_x.shape[0]
-    n_u = sysx.B_x.shape[1]
-    n_phi = v_bar.shape[0]
-    Ru_i = np.diag(np.concatenate([np.ones(n_u), 1.0 / cond.d]))
-    Rx_i = scipy.linalg.block_diag(cond.Ti, np.diag(1.0 / cond.d))
-    Q1 = cp.Variable((n_x, n_x), symmetric=True)
-    q2 = cp.Variable(n_phi)
-    Q2 = cp.diag(q2)
-    L = cp.Variable((n_u + n_phi, n_x + n_phi))
-    Q = cp.bmat([[Q1, np.zeros((n_x, n_phi))], [np.zeros((n_phi, n_x)), Q2]])
-    R = Ru_i @ (Nt_c @ Q - L) @ Rx_i.T  # ÑQ − L in the original coordinates
-    M = cp_lmi(cs.A, cs.B, Q1, Q2, L, n_u)
-    rows = cs.rows()
-    cons = [
-        M >> cfg.margin * np.eye(M.shape[0]),
-        cp.sum(cp.multiply(rows @ Q1, rows), axis=1) <= 1.0,
-    ]
-    obj = cfg.eta_roa * cp.log_det(Q1) - cp.sum(cp.multiply(Y, R)) - cfg.rho / 2.0 * cp.sum_squares(R)
-    prob = cp.Problem(cp.Maximize(obj), cons)
-    status, solver, attempts = solve_problem(prob, cfg.solvers)
+    cond, attempts = _start_conditioning(sysx, spec, W, v_bar, prev, cfg)
+    first = cfg.solvers[:1]
+    tried: list[dict[str, Any]] = []
+
+    def presolve(c: Conditioning) -> Conditioning | None:
+        for cap in (PRESOLVE_ITERS, PRESOLVE_ITERS // 3):  # the shorter one if the solver failed first
+            res = _ql_solve_in(spec, Y, cfg, c, first, max_iter=cap)
+            attempts.extend({**a, "purpose": "coordinates: capped presolve"} for a in res["attempts"])
+            if "Q1" in res and np.all(np.isfinite(res["Q1"])) and np.all(res["q2"] > 0):
+                return recentred_conditioning(res["Q1"], res["q2"], "presolve")
+        return None
+
+    def chain(c: Conditioning, names: tuple[str, ...]) -> dict[str, Any]:
+        res = _ql_solve_in(spec, Y, cfg, c, names)
+        tried.append(res)
+        for _ in range(max_polish):
+            if res["status"] == OPTIMAL or "Q1" not in res:
+                break
+            res = _ql_solve_in(spec, Y, cfg, recentred_conditioning(res["Q1"], res["q2"]), names)
+            tried.append(res)
+        return res
+
+    can_presolve = first == ("CLARABEL",)  # an interior-point iterate: centred, q2 > 0
+    presolved = can_presolve and cond.kind in ("identity", "lyapunov")
+    if presolved:
+        cond = presolve(cond) or cond
+    res = chain(cond, first)
+    if res["status"] != OPTIMAL and not any("Q1" in r for r in tried) and can_presolve and not presolved:
+        again = presolve(cond)
+        if again is not None:
+            res = chain(again, first)
+    if res["status"] != OPTIMAL and len(cfg.solvers) > 1:
+        with_point = [r for r in tried if "Q1" in r]
+        start = recentred_conditioning(with_point[-1]["Q1"], with_point[-1]["q2"]) if with_point else cond
+        res = _ql_solve_in(spec, Y, cfg, start, cfg.solvers[1:])
+        tried.append(res)
+        if res["status"] != OPTIMAL and "Q1" in res:
+            chain(recentred_conditioning(res["Q1"], res["q2"]), first)
+    usable = [r for r in tried if r["status"] in USABLE and "Q1" in r]
+    optimal = [r for r in usable if r["status"] == OPTIMAL]
+    best = optimal[0] if optimal else (usable[-1] if usable else tried[-1])
+    attempts.extend(a for r in tried for a in r["attempts"])
     seconds = time.perf_counter() - t0
-    if status not in USABLE or Q1.value is None or q2.value is None or L.value is None:
-        return {"status": status, "solver": solver, "attempts": attempts, "seconds": seconds}
-    Q1v, q2v = cond.to_original(0.5 * (Q1.value + Q1.value.T), np.asarray(q2.value, dtype=np.float64))
-    sign, ld = np.linalg.slogdet(Q1v)
+    if best["status"] not in USABLE or "Q1" not in best:
+        return {"status": best["status"], "solver": best["solver"], "attempts": attempts, "seconds": seconds}
+    sign, ld = np.linalg.slogdet(best["Q1"])
     return _QL(
-        Q1=Q1v,
-        q2=q2v,
-        L=Ru_i @ np.asarray(L.value, dtype=np.float64) @ Rx_i.T,
-        status=status,
-        solver=solver,
+        Q1=best["Q1"],
+        q2=best["q2"],
+        L=best["L"],
+        status=best["status"],
+        solver=best["solver"],
         logdet_Q1=float(ld) if sign > 0 else float("-inf"),
         seconds=seconds,
+        attempts=attempts,
     )
 
 
@@ -225,7 +337,8 @@ def admm_train(
     x_*, y_*: data in network coordinates (x = e / e_scale, y = δu / du_scale). e_scale defaults
     to the Table I box (n_x = 12) and du_scale to ones; H, h as in ``solve_certificate``.
     Log entries: iter, mse_train, mse_val, frobenius (‖ÑQ − L‖_F after step 2), rel_change,
-    logdet_Q1, solver, status, adam_seconds, sdp_seconds, seconds.
+    logdet_Q1, solver, status, adam_seconds, sdp_seconds, sdp_solves (solver calls of the step,
+    ``ql_step``), seconds.
     """
     t_start = time.perf_counter()
     x_train, y_train = _check_xy(x_train, y_train)
@@ -266,7 +379,7 @@ def admm_train(
         raise AdmmError(f"initial (Q, L) SDP: status {ql['status']} ({ql['solver']}), need optimal")
     frob_prev = float(np.linalg.norm(_residual(W, vbar(W), ql)))
     init.update(status=ql.status, solver=ql.solver, frobenius=frob_prev, logdet_Q1=ql.logdet_Q1,
-                seconds=time.perf_counter() - t_start)
+                sdp_solves=len(ql.attempts), seconds=time.perf_counter() - t_start)
     init_mse_val = mse(W, x_val, y_val)
 
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -306,9 +419,9 @@ def admm_train(
             new = ql_step(sysx, W, vb, Y, cfg, prev=ql)
             t2 = time.perf_counter()
             if isinstance(new, _QL):
-                ql, status, solver = new, new.status, new.solver
+                ql, status, solver, n_solves = new, new.status, new.solver, len(new.attempts)
             else:  # keep the previous (Q, L); the log says the step failed
-                status, solver = str(new["status"]), str(new["solver"])
+                status, solver, n_solves = str(new["status"]), str(new["solver"]), len(new["attempts"])
             # (3) multiplier.
             R = _residual(W, vb, ql)
             Y = Y + cfg.rho * R
@@ -326,6 +439,7 @@ def admm_train(
                 "status": status,
                 "adam_seconds": t1 - t0,
                 "sdp_seconds": t2 - t1,
+                "sdp_solves": n_solves,
                 "seconds": time.perf_counter() - t0,
             }
             log.append(entry)

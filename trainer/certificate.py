@@ -324,11 +324,15 @@ SCS_OPTIONS: dict[str, Any] = {"eps_abs": 1e-7, "eps_rel": 1e-7}
 _NO_POINT = ("solver_error", "infeasible", "unbounded", "infeasible_inaccurate", "unbounded_inaccurate")
 
 
-def solve_problem(problem: cp.Problem, solvers: Sequence[str]) -> tuple[str, str, list[dict]]:
+def solve_problem(
+    problem: cp.Problem, solvers: Sequence[str], max_iter: int | None = None
+) -> tuple[str, str, list[dict]]:
     """Solve with each solver in turn until one reports optimal -> (status, solver, attempts).
 
-    attempts: [{"solver", "status", "seconds", "error"?}]. When none is optimal the returned
-    status is the last one seen (or "solver_error") and the variables hold that attempt.
+    attempts: [{"solver", "status", "seconds", "iterations"?, "error"?}]. When none is optimal the
+    returned status is the last one seen (or "solver_error") and the variables hold that attempt.
+    max_iter: an iteration cap for a solve whose point only picks coordinates (a capped solve ends
+    "user_limit" with its last iterate; the tolerances are unchanged).
     """
     attempts: list[dict] = []
     status, used = "solver_error", ""
@@ -339,12 +343,16 @@ def solve_problem(problem: cp.Problem, solvers: Sequence[str]) -> tuple[str, str
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # inaccuracy shows in the status
                 if name == "SCS":
-                    problem.solve(solver=name, max_iters=SCS_MAX_ITERS, **SCS_OPTIONS)
+                    iters = SCS_MAX_ITERS if max_iter is None else max_iter
+                    problem.solve(solver=name, max_iters=iters, **SCS_OPTIONS)
                 elif name == "CLARABEL":
-                    problem.solve(solver=name, **CLARABEL_OPTIONS)
+                    cap = {} if max_iter is None else {"max_iter": max_iter}
+                    problem.solve(solver=name, **CLARABEL_OPTIONS, **cap)
                 else:
                     problem.solve(solver=name)
             entry["status"] = str(problem.status)
+            if problem.solver_stats is not None and problem.solver_stats.num_iters is not None:
+                entry["iterations"] = int(problem.solver_stats.num_iters)
         except cp.error.SolverError as exc:
             entry["status"] = "solver_error"
             entry["error"] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
@@ -391,6 +399,27 @@ class Conditioning:
 
 def spectral_radius(A: np.ndarray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+#: Random sector vertices tried by ``sector_vertex_radius`` (besides all-α): ~10 ms in all.
+N_SECTOR_VERTICES = 128
+
+
+def sector_vertex_radius(
+    A_x: np.ndarray, B_x: np.ndarray, weights: Weights, v_bar: np.ndarray, n: int = N_SECTOR_VERTICES, seed: int = 0
+) -> float:
+    """Largest spectral radius of the linear loops A_x + B_x W3 Σ2 W2 Σ1 W1 over sector vertices
+    Σ = diag(σ), σ_i ∈ {α_i, 1} (all α_i, then ``n`` random ones). A solution of LMI (5) makes V
+    decrease along every one of them (a constant slope σ_i ∈ [α_i, 1] satisfies the sector
+    inequality), so a radius >= 1 shows that LMI (5) is infeasible at this v̄; below 1 shows nothing.
+    Used only to order the solves (``_solve_conditioned``'s phase1_first), never as a verdict."""
+    W1, W2, W3 = weights
+    alpha = sector_alpha(v_bar)
+    n1 = W1.shape[0]
+    rng = np.random.default_rng(seed)
+    sig = np.vstack([alpha, np.where(rng.uniform(size=(n, alpha.shape[0])) < 0.5, alpha, 1.0)])
+    loops = A_x + np.einsum("ij,kj,jl,kl,lm->kim", B_x @ W3, sig[:, n1:], W2, sig[:, :n1], W1)
+    return float(np.max(np.abs(np.linalg.eigvals(loops))))
 
 
 def equilibrated_min_eig(M: np.ndarray) -> float:
@@ -536,7 +565,12 @@ def _solve_in(spec: _Spec, cond: Conditioning, objective: str, margin: float, so
 
 
 def _solve_conditioned(
-    spec: _Spec, margin: float, solvers: Sequence[str], start: Conditioning, max_polish: int = 2
+    spec: _Spec,
+    margin: float,
+    solvers: Sequence[str],
+    start: Conditioning,
+    max_polish: int = 2,
+    phase1_first: bool = False,
 ) -> dict:
     """max log det Q1 for ``spec``, numerically guarded:
 
@@ -548,6 +582,16 @@ def _solve_conditioned(
        (``phase1_t``). Otherwise recentre on the phase-1 point, shrunk onto the linear rows, and
        solve (and polish) again.
     The result is the optimal answer, else the last one with a point, else the last one.
+
+    phase1_first (for a start that is not a solved point: the Lyapunov transform): phase 1 runs
+    before step 1. A computed t* <= 0 means no (Q1, q2) has LMI ≻ 0 at all (an interior phase-1
+    iterate has t < λ_min(LMI) <= 0 then), so the log-det SDP is infeasible for every margin > 0
+    and is not solved: the result has status "infeasible", no point, and ``logdet_solved`` False.
+    Otherwise steps 1-2 run from the phase-1 point when t* > margin, then (if that gave no optimal
+    answer, or 0 < t* <= margin) from ``start`` as without the flag. Why: on the shipped rflh
+    network the log-det solve of each infeasible v̄ scale ran ~6 s to NumericalError before phase
+    1 (~3 s, t* ≈ −5e-7) settled it, two of the three scales of ``ultraslow certify``; callers set
+    the flag where ``sector_vertex_radius`` >= 1, since on a feasible scale phase 1 is an extra solve.
     """
     tried: list[dict] = []
 
@@ -561,21 +605,39 @@ def _solve_conditioned(
             tried.append(res)
         return res if res["status"] == OPTIMAL else None
 
-    best = chain(start)
+    def run_phase1() -> tuple[dict, Conditioning | None]:
+        p1 = _solve_in(spec, start, "margin", margin, solvers)
+        tried.append(p1)
+        t_star = p1.get("t")
+        if p1["status"] != OPTIMAL or t_star is None or not t_star > margin:
+            return p1, None
+        Q1, q2 = p1["Q1"], p1["q2"]
+        rows = spec.rows()
+        k = float(np.max(np.einsum("ij,jk,ik->i", rows, Q1, rows)))  # shrink onto the rows
+        return p1, recentred_conditioning(Q1 / k, None if q2 is None else q2 / k, "phase1")
+
     phase1: dict | None = None
-    if best is None:
-        phase1 = _solve_in(spec, start, "margin", margin, solvers)
-        tried.append(phase1)
+    best: dict | None = None
+    if phase1_first:
+        phase1, c1 = run_phase1()
         t_star = phase1.get("t")
-        if phase1["status"] == OPTIMAL and t_star is not None and t_star > margin:
-            Q1, q2 = phase1["Q1"], phase1["q2"]
-            rows = spec.rows()
-            k = float(np.max(np.einsum("ij,jk,ik->i", rows, Q1, rows)))  # shrink onto the rows
-            Q1, q2 = Q1 / k, (None if q2 is None else q2 / k)
-            best = chain(recentred_conditioning(Q1, q2, "phase1"))
+        if phase1["status"] == OPTIMAL and t_star is not None and t_star <= 0.0:
+            return {"status": "infeasible", "solver": phase1["solver"], "attempts": list(phase1["attempts"]),
+                    "cond": start, "phase1_status": phase1["status"], "phase1_t": t_star, "logdet_solved": False}
+        if c1 is not None:
+            best = chain(c1)
+        if best is None:
+            best = chain(start)
+    else:
+        best = chain(start)
+        if best is None:
+            phase1, c1 = run_phase1()
+            if c1 is not None:
+                best = chain(c1)
     if best is None:
-        with_point = [r for r in tried if "Q1" in r and r is not phase1]
-        best = with_point[-1] if with_point else tried[0]
+        logdet = [r for r in tried if r is not phase1]
+        with_point = [r for r in logdet if "Q1" in r]
+        best = with_point[-1] if with_point else logdet[0]
     out = dict(best)
     out["attempts"] = [a for r in tried for a in r["attempts"]]
     if phase1 is not None:
@@ -846,8 +908,9 @@ def _finish(
         reason = f"solver status: {status} ({tried or 'none'}), need optimal"
         pt = res.get("phase1_t") if res else None
         if res and res.get("phase1_status") == OPTIMAL and pt is not None and pt <= margin:
+            last = "log-det SDP not solved (t* <= 0)" if res.get("logdet_solved") is False else f"last solve {status}"
             reason = (f"LMI infeasible: phase-1 max margin t* = {pt:.3g} <= margin {margin:.3g} "
-                      f"(no strictly feasible point); last solve {status}")
+                      f"(no strictly feasible point); {last}")
     elif not reason and not cert.lmi_min_eig > 0:
         reason = f"lmi_min_eig: {cert.lmi_min_eig:.3g} (equilibrated), must be > 0"
     cert.reason = reason
@@ -928,9 +991,14 @@ def solve_certificate(
 
     def run(vb: np.ndarray, s: float | None, names: Sequence[str], start: Conditioning | None) -> tuple[dict, _Spec]:
         spec = _nn_spec(sysx, W, vb)
-        res = _solve_conditioned(spec, margin, names, start or start_for(spec, vb))
+        # From the Lyapunov start, phase 1 first where a sector-vertex loop is unstable (the
+        # log-det SDP is then infeasible; ``_solve_conditioned``): on the shipped rflh network
+        # the log-det solve of such a scale ran ~6 s to NumericalError before phase 1 (~3 s) said so.
+        vr = {"vertex_radius": sector_vertex_radius(sysx.A_x, sysx.B_x, W, vb)} if start is None else {}
+        res = _solve_conditioned(spec, margin, names, start or start_for(spec, vb),
+                                 phase1_first=vr.get("vertex_radius", 0.0) >= 1.0)
         for a in res["attempts"]:
-            attempts.append({**a, "vbar_scale": s, "logdet_Q1": res.get("logdet")})
+            attempts.append({**a, "vbar_scale": s, "logdet_Q1": res.get("logdet"), **vr})
         return res, spec
 
     if vb_fixed is not None:
