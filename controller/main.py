@@ -19,7 +19,7 @@ import numpy as np
 from go2 import wire
 from go2.constants import TICK_UNIT_S
 from go2.mcaplog import McapLog
-from go2.procinfo import StopOnSignals, peak_rss_mb, quiet_gc
+from go2.procinfo import StopOnSignals, peak_rss_mb, prompt_threads, quiet_gc
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkConfig, fault_config_for
 
@@ -128,6 +128,7 @@ def run_controller(opts: ControllerOptions) -> dict:
     last_footholds: bytes | None = None
     states_skipped = 0  # stale states skipped because a newer one was already waiting
     quiet_gc()
+    prompt_threads()
     t_start = time.monotonic()
     reason = "duration"
     try:

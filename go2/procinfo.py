@@ -46,3 +46,17 @@ def quiet_gc(gen0_threshold: int = 20_000) -> None:
     gc.freeze()
     _, g1, g2 = gc.get_threshold()
     gc.set_threshold(gen0_threshold, g1, g2)
+
+
+def prompt_threads(interval_s: float = 1e-4) -> None:
+    """Let Zenoh's receive thread in within ``interval_s`` while the loop computes.
+
+    A subscriber callback needs the GIL; CPython hands it over only when the running thread
+    blocks or after the switch interval (5 ms by default). A state or command that arrived
+    while the loop was busy (the simulator spinning to its tick, the controller storing its
+    log) therefore waited up to 5 ms, and the real-time simulator counted the late commands as
+    deadline misses. 100 µs bounds that wait at a small cost in thread switches.
+    """
+    import sys
+
+    sys.setswitchinterval(interval_s)

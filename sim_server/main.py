@@ -21,7 +21,7 @@ import orjson
 from go2 import wire
 from go2.constants import CONTROL_DT
 from go2.mcaplog import McapLog
-from go2.procinfo import StopOnSignals, peak_rss_mb, quiet_gc
+from go2.procinfo import StopOnSignals, peak_rss_mb, prompt_threads, quiet_gc
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink, fault_config_for
 from sim_server.sim import Go2Sim
@@ -133,6 +133,7 @@ def run_sim(opts: SimOptions) -> SimResult:
                 sim.apply_command(cmd)
                 started = True
         quiet_gc()
+        prompt_threads()
         wall0 = time.monotonic()
         if started:
             if opts.clock == "lockstep":
