@@ -100,6 +100,9 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
         ctl_p = subprocess.Popen(ctl_cmd, stdout=ctl_log, stderr=subprocess.STDOUT, env=env)
         interrupted = False
         ctl_died_first: int | None = None
+        # Ctrl-C must reach this loop even when the launcher was started with SIGINT ignored (a
+        # background job of a non-interactive shell inherits SIG_IGN); its children handle it too.
+        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             while sim_p.poll() is None:
                 if ctl_died_first is None and ctl_p.poll() is not None:
@@ -112,6 +115,8 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
             for p in (sim_p, ctl_p):
                 if p.poll() is None:
                     p.send_signal(signal.SIGINT)
+        finally:
+            signal.signal(signal.SIGINT, old_int)
         # The simulator is done (or interrupted): stop the controller cleanly.
         if ctl_p.poll() is None:
             try:
