@@ -63,6 +63,7 @@ from estimator.config import EstimatorConfig
 from estimator.kf import Estimate, LegKalmanEstimator
 from go2 import wire
 from go2.constants import CONTROL_DT, N_MOTORS, PAIRS, TICK_UNIT_S
+from go2.mcaplog import log_array as _arr
 from go2.scenario import Scenario
 
 from .stand import JointCommand, StandConfig, StandMemory, stand_command
@@ -184,12 +185,6 @@ def _load_networks(cfg: ControllerConfig) -> dict[str, DuPolicy]:
     if missing:
         raise ControllerError(f"nn_models: no network for {', '.join(missing)}; allowed: one per pair")
     return nets
-
-
-def _arr(a: np.ndarray) -> np.ndarray:
-    """A log copy of an array, flattened, float32 (~7 significant digits: logs and plots; the
-    commands themselves are logged exactly as raw wire bytes)."""
-    return np.ravel(a).astype(np.float32)
 
 
 class Controller:

@@ -159,8 +159,7 @@ class GaitConfig:
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0.0):
                 raise GaitError(f"gait.{name}: {v!r} is not allowed (needs a finite value > 0 m)")
         for name in ("tie_m", "z_correction_max_m", "z_start_correction_max_m", "z_start_correction_min_m",
-                     "touchdown_light_n",
-                     "touchdown_light_s"):
+                     "touchdown_light_n", "touchdown_light_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
                 raise GaitError(f"gait.{name}: {v!r} is not allowed (needs a finite value >= 0)")

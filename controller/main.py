@@ -19,6 +19,7 @@ import numpy as np
 from go2 import wire
 from go2.constants import TICK_UNIT_S
 from go2.mcaplog import McapLog
+from go2.mcaplog import log_array as _arr
 from go2.procinfo import StopOnSignals, peak_rss_mb, prompt_threads, quiet_gc
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkConfig, fault_config_for
@@ -80,11 +81,6 @@ class _ArrivalClockLink(ControllerLink):
 
 #: The certified networks shipped with the package (one per pair: lfrh.npz, rflh.npz).
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parent / "models"
-
-
-def _arr(a: np.ndarray) -> np.ndarray:
-    """A log copy of a decoded array: float32 (the raw bytes beside it carry the exact values)."""
-    return np.asarray(a, dtype=np.float32)
 
 
 def run_controller(opts: ControllerOptions) -> dict:

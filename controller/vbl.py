@@ -222,10 +222,6 @@ class SignRiccati:
         self._done = False
         self.P: np.ndarray | None = None
 
-    @property
-    def done(self) -> bool:
-        return self._done
-
     def step(self) -> bool:
         """One Newton step of the sign iteration (and, at convergence, P). True when P is ready."""
         if self._done:

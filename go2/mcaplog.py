@@ -90,6 +90,12 @@ def _default(v: Any) -> Any:
     raise TypeError(f"type {type(v).__name__} is not JSON-encodable")
 
 
+def log_array(a: Any) -> np.ndarray:
+    """A log copy of an array: flattened float32 (~7 significant digits, enough for logs and plots;
+    exact values travel beside it where they matter, e.g. the raw wire bytes of states and commands)."""
+    return np.ravel(a).astype(np.float32)
+
+
 def encode_message(obj: dict[str, Any]) -> bytes:
     """One log message as JSON bytes (what :meth:`McapLog.write` stores)."""
     return orjson.dumps(obj, default=_default, option=_DUMPS_OPTIONS)
