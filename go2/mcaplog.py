@@ -16,6 +16,7 @@ import io
 import json
 import os
 import struct
+import time
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -180,6 +181,7 @@ class McapLog:
         while q and (max_messages is None or n < max_messages) and not stop():
             self._add(*q.popleft())
             n += 1
+            time.sleep(0)  # give the GIL away: the input's receive callback needs it to arrive
         return n
 
     def flush(self) -> None:

@@ -278,6 +278,15 @@ def _close_session(session: zenoh.Session, entities: list[Any]) -> None:
         session.close()
 
 
+def _let_zenoh_send() -> None:
+    """Hand the GIL over once after a put. zenoh-python finishes a put on one of its own threads,
+    which needs the GIL: measured here, a sender that goes on computing in Python after put() held
+    the sample back for as long as it computed (a 288-byte sample: 0.10 ms p50 to the other
+    process, 0.56 ms when the sender computed for 0.5 ms after the put; 0.10 ms again with one
+    release between). A zero sleep releases the GIL and lets that thread take it at once."""
+    time.sleep(0)
+
+
 def _queue_get(q: queue.SimpleQueue[Any], timeout_s: float) -> Any | None:
     try:
         if timeout_s <= 0.0:
@@ -624,6 +633,7 @@ class _Link:
             pub.put(data)
         except Exception as exc:
             raise TransportError(f"zenoh: {what} put failed: {_one_line(exc)}") from None
+        _let_zenoh_send()
 
     def _put(self, pub: zenoh.Publisher, payload: bytes, what: str) -> None:
         self._check_open()
@@ -632,6 +642,7 @@ class _Link:
             pub.put(data)
         except Exception as exc:
             raise TransportError(f"zenoh: {what} put failed: {_one_line(exc)}") from None
+        _let_zenoh_send()
 
     @staticmethod
     def _wait_matching(pub: zenoh.Publisher | None, timeout_s: float) -> bool:

@@ -5,7 +5,9 @@ until the first command arrives, republish the first state every 100 ms of wall 
 command that does not come within ``lockstep_timeout_s`` (wall) lets the simulator go on,
 and after 20 ms of simulated time without a valid command the watchdog damps the motors.
 ``realtime``: advance at real-time factor 1 with the newest valid command, whatever its ack
-(the simulator waits for the first command before it starts, as in lockstep).
+(the simulator waits for the first command before it starts, as in lockstep). Timed as the
+robot is: each state goes out at its own wall time and the command that answers it is applied
+at the next tick (see :func:`_realtime_loop`).
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ def run_sim(opts: SimOptions) -> SimResult:
         last_footholds_t = -1.0
         last_footholds_n = -1
 
-        def publish(state: wire.State) -> None:
+        def publish(state: wire.State, payload: bytes | None = None) -> None:
             nonlocal last_footholds_t, last_footholds_n
             t = sim.t
             # Footholds first, on the state's priority: Zenoh keeps their order, so the controller
@@ -104,7 +106,7 @@ def run_sim(opts: SimOptions) -> SimResult:
                 if truth_log is not None and n_vis != last_footholds_n:
                     truth_log.write("/terrain/footholds", t, fh)
                 last_footholds_t, last_footholds_n = t, n_vis
-            link.send_state(wire.encode_state(state))
+            link.send_state(payload if payload is not None else wire.encode_state(state))
             truth = sim.truth()
             if truth_log is not None:
                 truth_log.write("/sim/truth", t, truth)
@@ -126,7 +128,7 @@ def run_sim(opts: SimOptions) -> SimResult:
                 if time.monotonic() - t_connect > opts.connect_timeout_s:
                     reason = "no_controller"
                     break
-                link.send_state(wire.encode_state(state))
+                link.send_state(payload if payload is not None else wire.encode_state(state))
                 continue
             cmd = rx.accept(payload)
             if isinstance(cmd, wire.Command):
@@ -198,9 +200,18 @@ def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop) -> 
 
 
 def _realtime_loop(sim, link, rx, publish, state, duration, stop) -> wire.State:  # type: ignore[no-untyped-def]
+    """Hardware timing. The state of tick k goes out at its own wall time T_k (not before: it
+    would be a state from the future); the physics of [t_k, t_k+1] runs at once with the command
+    in force, while the controller works on state k. At T_k+1 the newest command is applied for
+    the next 2 ms, and it is a deadline miss unless it answers state k: a one-tick actuation
+    delay, as on the robot, and a whole period for the round trip."""
     t0 = time.perf_counter()
     k = 0
     while sim.t < duration - 1e-9 and not stop.flag:
+        sim.step_tick()
+        sim.next_state_seq()
+        nxt = sim.state()
+        nxt_payload = wire.encode_state(nxt)
         k += 1
         target = t0 + k * CONTROL_DT
         if time.perf_counter() > target + CONTROL_DT:
@@ -210,23 +221,25 @@ def _realtime_loop(sim, link, rx, publish, state, duration, stop) -> wire.State:
             sim.counters.overruns += 1
             t0 = time.perf_counter() - k * CONTROL_DT + CONTROL_DT
             target = t0 + k * CONTROL_DT
-        # Sleep most of the way, then spin: time.sleep overshoots by ~50-100 µs.
+        # Sleep most of the way, then spin: time.sleep overshoots by ~50-100 µs. The spin gives
+        # the GIL away on every turn, so a command arriving now reaches the queue (Zenoh's receive
+        # thread needs the GIL to run its callback) before the drain below.
         while True:
             now = time.perf_counter()
             rem = target - now
             if rem <= 0:
                 break
-            if rem > 3e-4:
-                time.sleep(rem - 2e-4)
+            time.sleep(rem - 2e-4 if rem > 3e-4 else 0)
+        # The state first, then the commands: what arrived by now is what the motors take.
+        drained = link.drain_commands()
+        publish(nxt, nxt_payload)
         newest: wire.Command | None = None
-        for payload in link.drain_commands():
+        for payload in drained:
             cmd = rx.accept(payload)
             if isinstance(cmd, wire.Command):
                 newest = cmd
         if newest is not None:
             sim.apply_command(newest)
-        sim.step_tick(answered_seq=state.seq)
-        sim.next_state_seq()
-        state = sim.state()
-        publish(state)
+        sim.count_deadline(state.seq)
+        state = nxt
     return state

@@ -253,14 +253,20 @@ class Go2Sim:
         answered_seq: seq of the last published state; a command with another ack counts as a
         deadline miss (only once a controller has spoken).
         """
-        if answered_seq is not None and self.last_valid_cmd_t is not None and self.last_ack != answered_seq:
-            self.counters.deadline_misses += 1
+        if answered_seq is not None:
+            self.count_deadline(answered_seq)
         self._watchdog()
         self._apply_pushes()
         mujoco.mj_step(self.model, self.data, nstep=STEPS_PER_TICK)
         self.tick += 1
         self.counters.ticks += 1
         self._update_pegs()
+
+    def count_deadline(self, answered_seq: int) -> None:
+        """Count a deadline miss if the command in force does not answer state ``answered_seq``
+        (only once a controller has spoken)."""
+        if self.last_valid_cmd_t is not None and self.last_ack != answered_seq:
+            self.counters.deadline_misses += 1
 
     def _apply_pushes(self) -> None:
         t = self.t

@@ -118,3 +118,52 @@ def test_core_is_deterministic(noise: str) -> None:
         runs.append((wire.encode_state(sim.state()), sim.truth()))
     assert runs[0][0] == runs[1][0]
     assert runs[0][1] == runs[1][1]
+
+
+class _InstantController:
+    """A fake link for ``_realtime_loop``: each drain returns a command answering the state that
+    was published ``lag`` publications ago (lag 1: the controller answered in time)."""
+
+    def __init__(self, lag: int) -> None:
+        self.lag = lag
+        self.published: list[tuple[float, wire.State]] = []  # (perf_counter at publish, state)
+
+    def publish(self, state: wire.State, payload: bytes | None = None) -> None:
+        import time
+
+        if payload is not None:
+            assert wire.decode_state(payload).seq == state.seq
+        self.published.append((time.perf_counter(), state))
+
+    def drain_commands(self) -> list[bytes]:
+        if len(self.published) < self.lag:
+            return []
+        answered = self.published[-self.lag][1]
+        return [wire.encode_command(_cmd(len(self.published), answered.seq))]
+
+
+@pytest.mark.parametrize(("lag", "misses_per_tick"), [(1, 0.0), (2, 1.0)])
+def test_realtime_clock_publishes_states_on_time_and_counts_late_answers(lag: int, misses_per_tick: float) -> None:
+    """The realtime loop is timed as the robot is: state k goes out at its own wall time (never
+    early), the command that answers it is applied at the next tick, and a tick whose command
+    answers an older state is a deadline miss."""
+    import time
+    from types import SimpleNamespace
+
+    from go2.constants import CONTROL_DT, TICK_UNIT_S
+    from sim_server.main import _realtime_loop
+
+    sim = Go2Sim(load_scenario("flat", ["sensor_noise=none"]))
+    fake = _InstantController(lag)
+    state = sim.state()
+    fake.publish(state)
+    sim.apply_command(_cmd(0, state.seq))  # the first command, as run_sim waits for it
+    n = 40
+    t0 = time.perf_counter()
+    last = _realtime_loop(sim, fake, wire.Receiver("command"), fake.publish, state, n * CONTROL_DT,
+                          SimpleNamespace(flag=False))
+    assert sim.counters.ticks == n and last.seq == fake.published[-1][1].seq
+    for k, (t_pub, st) in enumerate(fake.published[1:], start=1):
+        assert st.tick * TICK_UNIT_S == pytest.approx(k * CONTROL_DT)  # one state per 2 ms tick
+        assert t_pub >= t0 + k * CONTROL_DT - 1e-4  # never before its own time (loop start ~ t0)
+    assert sim.counters.deadline_misses == pytest.approx(misses_per_tick * n, abs=1)
