@@ -7,7 +7,11 @@ in any order. Motor frames use the MIT Mini-Cheetah big-endian bit fields; every
 is little-endian. ``go2/go2.dbc`` describes the same frames for ``cantools`` and CAN tools.
 
 Encoding and decoding are vectorised (numpy bit operations over the 12 motor frames and
-precompiled ``struct.Struct`` for the rest): a few tens of µs per message.
+precompiled ``struct.Struct`` for the rest). The decoder brings a message into canonical
+order first (already so in the common case: one struct unpack of the 18 record heads and a
+tuple compare), then reads every field at its fixed offset and validates in bulk; only a
+message that fails a bulk check goes through the record-by-record diagnosis that names the
+drop. About 10-15 µs per message to decode or encode a command (CPython, numpy 2).
 
 Rounding is round-half-to-even (``numpy.rint``, the same as Python's ``round``).
 
@@ -177,11 +181,19 @@ _DATA_U32X2 = struct.Struct("<II")
 _HDR_DATA = struct.Struct("<8xII")  # one header record: skip the head, seq and ack/tick
 # IMU_QUAT, IMU_GYRO, IMU_ACC, FOOT_FORCE records, contiguous, with their record heads.
 _IMU_TAIL = struct.Struct("<IBBBB4hIBBBB3hHIBBBB3hHIBBBB4h")
-_IMU_TAIL_DATA = struct.Struct("<8x4h8x3hH8x3hH8x4h")
 
 
 def _head(can_id: int) -> int:
     return can_id | (DLC << 32)
+
+
+def _per_motor(column: np.ndarray) -> np.ndarray:
+    """A (fields, 1) column of per-field constants repeated for every motor: (fields, 12).
+
+    Elementwise numpy operations on operands of equal shape skip broadcasting, which on these
+    tiny arrays costs about as much as the arithmetic; the values (and results) are the same.
+    """
+    return np.ascontiguousarray(np.broadcast_to(column, (len(column), N_MOTORS)))
 
 
 _CMD_IDS = (CMD_HEADER_ID, *range(MOTOR_CMD_BASE, MOTOR_CMD_BASE + N_MOTORS), CRC_ID)
@@ -196,39 +208,72 @@ _STATE_IDS = (
 )
 _CMD_HEADS = np.array([_head(i) for i in _CMD_IDS], dtype="<u8")
 _STATE_HEADS = np.array([_head(i) for i in _STATE_IDS], dtype="<u8")
-_CMD_MOTOR_HEADS = _CMD_HEADS[1:13].copy()
-_STATE_MOTOR_HEADS = _STATE_HEADS[1:13].copy()
 _N_CMD = len(_CMD_IDS)  # 14 records, 224 bytes
 _N_STATE = len(_STATE_IDS)  # 18 records, 288 bytes
 
 # MOTOR_CMD word (big-endian u64): p<<48 | v<<36 | kp<<24 | kd<<12 | t.
 _CMD_FIELDS = ("p_des", "v_des", "kp", "kd", "t_ff")
-_CMD_SHIFT = np.array([48, 36, 24, 12, 0], dtype=np.uint64)[:, None]
-_CMD_MASK = np.array([0xFFFF, 0xFFF, 0xFFF, 0xFFF, 0xFFF], dtype=np.uint64)[:, None]
-_CMD_LO = np.array([P_RANGE[0], V_RANGE[0], KP_RANGE[0], KD_RANGE[0], T_RANGE[0]])[:, None]
-_CMD_HI = np.array([P_RANGE[1], V_RANGE[1], KP_RANGE[1], KD_RANGE[1], T_RANGE[1]])[:, None]
+_CMD_SHIFT = _per_motor(np.array([48, 36, 24, 12, 0], dtype=np.uint64)[:, None])
+_CMD_MASK = _per_motor(np.array([0xFFFF, 0xFFF, 0xFFF, 0xFFF, 0xFFF], dtype=np.uint64)[:, None])
+_CMD_LO = _per_motor(np.array([P_RANGE[0], V_RANGE[0], KP_RANGE[0], KD_RANGE[0], T_RANGE[0]])[:, None])
+_CMD_HI = _per_motor(np.array([P_RANGE[1], V_RANGE[1], KP_RANGE[1], KD_RANGE[1], T_RANGE[1]])[:, None])
 _CMD_SPAN = _CMD_HI - _CMD_LO
 _CMD_UMAX = _CMD_MASK.astype(np.float64)
+#: The 12 MOTOR_CMD records with their heads filled in; encode_command copies it and sets data.
+_CMD_MOTOR_RECORDS = np.zeros(N_MOTORS, dtype=_REC)
+_CMD_MOTOR_RECORDS["head"] = _CMD_HEADS[1:13]
 
 # MOTOR_STATE word: idx<<56 | q<<40 | dq<<28 | tau<<16 | temperature<<8 | flags.
-_ST_SHIFT = np.array([56, 40, 28, 16, 8, 0], dtype=np.uint64)[:, None]
-_ST_MASK = np.array([0xFF, 0xFFFF, 0xFFF, 0xFFF, 0xFF, 0xFF], dtype=np.uint64)[:, None]
-_ST_LO = np.array([Q_RANGE[0], DQ_RANGE[0], TAU_STATE_RANGE[0]])[:, None]
-_ST_HI = np.array([Q_RANGE[1], DQ_RANGE[1], TAU_STATE_RANGE[1]])[:, None]
+# Decoder rows q, dq, tau (the index, temperature and flags bytes are read as bytes).
+_ST_SHIFT = _per_motor(np.array([40, 28, 16], dtype=np.uint64)[:, None])
+_ST_MASK = _per_motor(np.array([0xFFFF, 0xFFF, 0xFFF], dtype=np.uint64)[:, None])
+_ST_LO = _per_motor(np.array([Q_RANGE[0], DQ_RANGE[0], TAU_STATE_RANGE[0]])[:, None])
+_ST_HI = _per_motor(np.array([Q_RANGE[1], DQ_RANGE[1], TAU_STATE_RANGE[1]])[:, None])
 _ST_SPAN = _ST_HI - _ST_LO
-_ST_UMAX = _ST_MASK[1:4].astype(np.float64)
+_ST_UMAX = _ST_MASK.astype(np.float64)
 # Encoder rows q, dq, tau, temperature (temperature: (x - 0) * 255 / 255, rounded, clamped).
-_ST_ENC_LO = np.vstack((_ST_LO, [[TEMPERATURE_RANGE[0]]]))
-_ST_ENC_HI = np.vstack((_ST_HI, [[TEMPERATURE_RANGE[1]]]))
+_ST_ENC_SHIFT = _per_motor(np.array([40, 28, 16, 8], dtype=np.uint64)[:, None])
+_ST_ENC_LO = np.vstack((_ST_LO, np.full(N_MOTORS, float(TEMPERATURE_RANGE[0]))))
+_ST_ENC_HI = np.vstack((_ST_HI, np.full(N_MOTORS, float(TEMPERATURE_RANGE[1]))))
 _ST_ENC_SPAN = _ST_ENC_HI - _ST_ENC_LO
-_ST_ENC_UMAX = _ST_MASK[1:5].astype(np.float64)
+_ST_ENC_UMAX = np.vstack((_ST_UMAX, np.full(N_MOTORS, 255.0)))
 _ST_INDEX_WORD = np.arange(N_MOTORS, dtype=np.uint64) << np.uint64(56)
-_MOTOR_INDEX = np.arange(N_MOTORS, dtype=np.uint64)
+#: The 12 MOTOR_STATE records with their heads filled in; encode_state copies it and sets data.
+_ST_MOTOR_RECORDS = np.zeros(N_MOTORS, dtype=_REC)
+_ST_MOTOR_RECORDS["head"] = _STATE_HEADS[1:13]
 
 _IMU_LSB = np.array([QUAT_LSB] * 4 + [GYRO_LSB] * 3 + [ACC_LSB] * 3 + [FOOT_FORCE_LSB] * 4)
+_IMU_RAW_MIN = np.full(len(_IMU_LSB), float(I16_MIN))
+_IMU_RAW_MAX = np.full(len(_IMU_LSB), float(I16_MAX))
 _IMU_FIELDS = ("quat",) * 4 + ("gyro",) * 3 + ("acc",) * 3 + ("foot_force",) * 4
 _IMU_COMPONENT = (0, 1, 2, 3, 0, 1, 2, 0, 1, 2, 0, 1, 2, 3)
 _ST_FLOAT_FIELDS = ("q", "dq", "tau", "temperature")
+
+# --- Canonical message layout -----------------------------------------------------------
+# The decoder first brings a message into canonical order (WIRE.md's table order, which is
+# also ascending can_id: header, motors 0..11, [IMU_QUAT, IMU_GYRO, IMU_ACC, FOOT_FORCE,] CRC).
+# There every field sits at a fixed byte offset and is read straight from the payload.
+_CMD_HEADS_TUPLE = tuple(int(h) for h in _CMD_HEADS)
+_STATE_HEADS_TUPLE = tuple(int(h) for h in _STATE_HEADS)
+_CMD_HEADS_STRUCT = struct.Struct("<" + "Q8x" * _N_CMD)  # every record head, skipping data
+_STATE_HEADS_STRUCT = struct.Struct("<" + "Q8x" * _N_STATE)
+_MOTOR_DATA = RECORD_SIZE + 8  # byte offset of motor 0's data bytes (record 1)
+#: Byte k of every motor frame's data (B0 motor index, B7 flags), as a slice of the payload.
+_MOTOR_B0 = slice(_MOTOR_DATA, _MOTOR_DATA + N_MOTORS * RECORD_SIZE, RECORD_SIZE)
+_MOTOR_B7 = slice(_MOTOR_DATA + 7, _MOTOR_DATA + 7 + N_MOTORS * RECORD_SIZE, RECORD_SIZE)
+_MOTOR_INDEX_BYTES = bytes(range(N_MOTORS))
+#: Index of motor i's data word in the payload read as 8-byte words: 2 words a record.
+_MOTOR_WORD = np.arange(N_MOTORS) * (RECORD_SIZE // 8) + _MOTOR_DATA // 8
+_CMD_WORD_INDEX = np.tile(_MOTOR_WORD, (len(_CMD_FIELDS), 1))  # a row per MOTOR_CMD field
+_ST_WORD_INDEX = np.tile(_MOTOR_WORD, (3, 1))  # a row per MOTOR_STATE field q, dq, tau
+#: Bytes B6 (temperature) and B7 (flags) of every MOTOR_STATE, (2, 12), into the payload bytes.
+_ST_TEMP_FLAGS_INDEX = np.array([_MOTOR_WORD * 8 + 6, _MOTOR_WORD * 8 + 7])
+#: The 14 i16 of IMU_QUAT (4), IMU_GYRO (3), IMU_ACC (3), FOOT_FORCE (4), into the payload
+#: read as i16 (records 13..16; 8 i16 a record, data from the 5th).
+_IMU_I16_INDEX = np.array([(13 + r) * 8 + 4 + c for r, n in enumerate((4, 3, 3, 4)) for c in range(n)])
+#: seq, tick (record 0); IMU_QUAT w, x, y, z (record 13, bytes 216..223); the reserved u16 of
+#: IMU_GYRO (bytes 238..239) and IMU_ACC (bytes 254..255).
+_ST_SCALARS = struct.Struct("<8xII" "200x4h" "14xH" "14xH")
 
 
 # --- Encoder ----------------------------------------------------------------------------
@@ -286,8 +331,12 @@ def _stack_named(
 
 
 def _pack_linear(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, span: np.ndarray, umax: np.ndarray):
-    """u = round((clamp(x, lo, hi) - lo) * (2^b - 1) / (hi - lo)), as uint64."""
-    return np.rint((np.clip(x, lo, hi) - lo) * umax / span).astype(np.uint64)
+    """u = round((clamp(x, lo, hi) - lo) * (2^b - 1) / (hi - lo)), as uint64; x finite.
+
+    The clamp is ``minimum(maximum(x, lo), hi)``, which is ``np.clip`` without its dispatch
+    overhead (the two can differ only in the sign of a zero, which the cast to uint64 erases).
+    """
+    return np.rint((np.minimum(np.maximum(x, lo), hi) - lo) * umax / span).astype(np.uint64)
 
 
 def encode_command(cmd: Command) -> bytes:
@@ -299,8 +348,7 @@ def encode_command(cmd: Command) -> bytes:
     ack = _u32("ack", cmd.ack)
     x = _stack(_CMD_FIELDS, (cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff), N_MOTORS)
     u = _pack_linear(x, _CMD_LO, _CMD_HI, _CMD_SPAN, _CMD_UMAX)
-    rec = np.empty(N_MOTORS, dtype=_REC)
-    rec["head"] = _CMD_MOTOR_HEADS
+    rec = _CMD_MOTOR_RECORDS.copy()
     rec["data"] = np.bitwise_or.reduce(u << _CMD_SHIFT, axis=0)
     body = _REC_U32X2.pack(CMD_HEADER_ID, DLC, 0, 0, 0, seq, ack) + rec.tobytes()
     return body + _REC_U32X2.pack(CRC_ID, DLC, 0, 0, 0, zlib.crc32(body), _N_CMD - 1)
@@ -330,11 +378,11 @@ def encode_state(st: State) -> bytes:
     imu = _stack_named(_IMU_FIELDS, _IMU_COMPONENT, (st.quat, st.gyro, st.acc, st.foot_force))
 
     u = _pack_linear(x, _ST_ENC_LO, _ST_ENC_HI, _ST_ENC_SPAN, _ST_ENC_UMAX)
-    words = np.bitwise_or.reduce(u << _ST_SHIFT[1:5], axis=0) | _ST_INDEX_WORD | flags_u
-    rec = np.empty(N_MOTORS, dtype=_REC)
-    rec["head"] = _STATE_MOTOR_HEADS
+    words = np.bitwise_or.reduce(u << _ST_ENC_SHIFT, axis=0) | _ST_INDEX_WORD | flags_u
+    rec = _ST_MOTOR_RECORDS.copy()
     rec["data"] = words
-    raw = np.clip(np.rint(imu / _IMU_LSB), I16_MIN, I16_MAX).astype(np.int64).tolist()
+    # i16 fields: clamp(round(x / LSB), I16_MIN, I16_MAX), the clamp as in _pack_linear.
+    raw = np.minimum(np.maximum(np.rint(imu / _IMU_LSB), _IMU_RAW_MIN), _IMU_RAW_MAX).astype(np.int64).tolist()
     tail = _IMU_TAIL.pack(
         IMU_QUAT_ID, DLC, 0, 0, 0, *raw[0:4],
         IMU_GYRO_ID, DLC, 0, 0, 0, *raw[4:7], 0,
@@ -399,66 +447,94 @@ def _check_reserved(rec: np.ndarray) -> None:
         raise DecodeError("malformed", f"record {k} pad/res0 0x{int(pad[k]):04X}; allowed 0")
 
 
-def _validate(payload: bytes, heads: np.ndarray, ids: tuple[int, ...], header_id: int) -> np.ndarray:
-    """Return the records in canonical order, or raise DecodeError."""
+def _canonical(
+    payload: bytes, heads: struct.Struct, expected: tuple[int, ...], ids: tuple[int, ...], header_id: int
+) -> bytes:
+    """The payload's records in canonical order (validated up to the CRC), or raise DecodeError.
+
+    Fast path: a message already in canonical order with every head as expected (one struct
+    unpack and a tuple compare) needs only its CRC checked. Anything else goes through the
+    detailed checks, which name the first failure, and comes back reordered.
+    """
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise DecodeError("malformed", f"payload of type {type(payload).__name__}; allowed bytes")
     payload = bytes(payload)
+    if len(payload) == heads.size and heads.unpack(payload) == expected:
+        _check_crc(payload, len(expected))
+        return payload
     rec = _records(payload)
-    if len(rec) == len(heads) and (rec["head"] == heads).all():
-        _check_crc(payload, len(rec))
-        return rec
     perm = _check_structure(payload, ids, header_id)
     _check_crc(payload, len(rec))
     _check_reserved(rec)
-    return rec[perm]
+    return rec[perm].tobytes()
+
+
+def _motor_values(
+    payload: bytes,
+    index: np.ndarray,
+    shift: np.ndarray,
+    mask: np.ndarray,
+    span: np.ndarray,
+    umax: np.ndarray,
+    lo: np.ndarray,
+) -> np.ndarray:
+    """Linear motor fields of a canonical payload, a row per field: x = u * (hi - lo) / (2^b - 1) + lo.
+
+    All arguments but the payload are (fields, 12) constants; ``index`` picks each motor's data
+    word from the payload read as big-endian u64.
+    """
+    # Each row: the 12 motor words, converted to native byte order (bit operations on it are
+    # cheaper than on the big-endian view).
+    words = np.frombuffer(payload, dtype=">u8").take(index).astype(np.uint64)
+    return ((words >> shift) & mask).astype(np.float64) * span / umax + lo
 
 
 def decode_command(payload: bytes) -> Command:
     """Records → Command (values quantised as on the wire). Raises DecodeError."""
-    rec = _validate(payload, _CMD_HEADS, _CMD_IDS, CMD_HEADER_ID)
-    seq, ack = _HDR_DATA.unpack(rec[0:1].tobytes())
-    w = rec["data"][1:13].astype(np.uint64)
-    u = (w >> _CMD_SHIFT) & _CMD_MASK
-    x = u * _CMD_SPAN / _CMD_UMAX + _CMD_LO
+    p = _canonical(payload, _CMD_HEADS_STRUCT, _CMD_HEADS_TUPLE, _CMD_IDS, CMD_HEADER_ID)
+    seq, ack = _HDR_DATA.unpack_from(p)
+    x = _motor_values(p, _CMD_WORD_INDEX, _CMD_SHIFT, _CMD_MASK, _CMD_SPAN, _CMD_UMAX, _CMD_LO)
     return Command(seq=seq, ack=ack, p_des=x[0], v_des=x[1], kp=x[2], kd=x[3], t_ff=x[4])
 
 
 def decode_state(payload: bytes) -> State:
-    """Records → State (values quantised as on the wire). Raises DecodeError."""
-    rec = _validate(payload, _STATE_HEADS, _STATE_IDS, STATE_HEADER_ID)
-    data = rec["data"]
-    seq, tick = _HDR_DATA.unpack(rec[0:1].tobytes())
-    w = data[1:13].astype(np.uint64)
-    u = (w >> _ST_SHIFT) & _ST_MASK
-    if (u[0] != _MOTOR_INDEX).any():
-        k = int(np.nonzero(u[0] != _MOTOR_INDEX)[0][0])
-        raise DecodeError("malformed", f"MOTOR_STATE_{k} B0 motor index {int(u[0][k])}; allowed {k}")
-    if (u[5] & ~np.uint64(FLAGS_MASK)).any():
-        k = int(np.nonzero(u[5] & ~np.uint64(FLAGS_MASK))[0][0])
-        raise DecodeError("malformed", f"MOTOR_STATE_{k} flags 0x{int(u[5][k]):02X}; allowed bits 0..2")
-    x = u[1:4] * _ST_SPAN / _ST_UMAX + _ST_LO
-    tail = _IMU_TAIL_DATA.unpack(rec[13:17].tobytes())
-    raw = np.array(tail, dtype=np.float64)
-    if tail[7] or tail[11]:
-        raise DecodeError("malformed", f"IMU_GYRO/IMU_ACC reserved bytes {tail[7]}/{tail[11]}; allowed 0")
-    n2 = tail[0] * tail[0] + tail[1] * tail[1] + tail[2] * tail[2] + tail[3] * tail[3]
-    norm = n2**0.5 * QUAT_LSB
+    """Records → State (values quantised as on the wire). Raises DecodeError.
+
+    Each check after the CRC is one bulk test on the canonical payload (a bytes compare, a
+    max, integer arithmetic); only a failing one looks for the frame to name.
+    """
+    p = _canonical(payload, _STATE_HEADS_STRUCT, _STATE_HEADS_TUPLE, _STATE_IDS, STATE_HEADER_ID)
+    seq, tick, qw, qx, qy, qz, gyro_reserved, acc_reserved = _ST_SCALARS.unpack_from(p)
+    index = p[_MOTOR_B0]
+    if index != _MOTOR_INDEX_BYTES:
+        k = next(i for i, b in enumerate(index) if b != i)
+        raise DecodeError("malformed", f"MOTOR_STATE_{k} B0 motor index {index[k]}; allowed {k}")
+    flags = p[_MOTOR_B7]
+    if max(flags) > FLAGS_MASK:  # FLAGS_MASK is bits 0..2: a byte above it has a reserved bit
+        k = next(i for i, b in enumerate(flags) if b & ~FLAGS_MASK)
+        raise DecodeError("malformed", f"MOTOR_STATE_{k} flags 0x{flags[k]:02X}; allowed bits 0..2")
+    if gyro_reserved or acc_reserved:
+        raise DecodeError(
+            "malformed", f"IMU_GYRO/IMU_ACC reserved bytes {gyro_reserved}/{acc_reserved}; allowed 0"
+        )
+    norm = (qw * qw + qx * qx + qy * qy + qz * qz) ** 0.5 * QUAT_LSB
     if norm < QUAT_NORM_MIN:
         raise DecodeError(
             "nan", f"quaternion norm {norm:.4f} cannot be normalised; allowed >= {QUAT_NORM_MIN}"
         )
     if norm > QUAT_NORM_MAX:
         raise DecodeError("malformed", f"quaternion norm {norm:.4f}; allowed <= {QUAT_NORM_MAX}")
-    imu = np.concatenate((raw[0:7], raw[8:11], raw[12:16])) * _IMU_LSB
+    x = _motor_values(p, _ST_WORD_INDEX, _ST_SHIFT, _ST_MASK, _ST_SPAN, _ST_UMAX, _ST_LO)
+    temp_flags = np.frombuffer(p, dtype=np.uint8).take(_ST_TEMP_FLAGS_INDEX)
+    imu = np.frombuffer(p, dtype="<i2").take(_IMU_I16_INDEX) * _IMU_LSB
     return State(
         seq=seq,
         tick=tick,
         q=x[0],
         dq=x[1],
         tau=x[2],
-        temperature=u[4].astype(np.uint8),
-        flags=u[5].astype(np.uint8),
+        temperature=temp_flags[0],
+        flags=temp_flags[1],
         quat=imu[0:4],
         gyro=imu[4:7],
         acc=imu[7:10],

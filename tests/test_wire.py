@@ -396,6 +396,42 @@ def test_reordered_middle_frames_accepted() -> None:
         np.testing.assert_array_equal(getattr(dec_st, f), getattr(ref_st, f))
 
 
+def test_state_drop_names_first_bad_motor_in_any_order() -> None:
+    """The bulk checks of decode_state still name the first offending motor, canonical or reordered."""
+    frames = split_records(_state_payload(14))
+    bad = [*frames]
+    for k in (7, 3):  # motors 7 and 3: B0 wrong; 3 is named
+        bad[1 + k] = (bad[1 + k][0], bytes([0x20 + k]) + bad[1 + k][1][1:])
+    for k, flag in ((9, 0x10), (5, 0x88)):  # motors 9 and 5: reserved flag bits; 5 is named
+        data = frames[1 + k][1]
+        frames[1 + k] = (frames[1 + k][0], data[:7] + bytes([flag]))
+    cases = (
+        (bad, "malformed: MOTOR_STATE_3 B0 motor index 35; allowed 3"),
+        (frames, "malformed: MOTOR_STATE_5 flags 0x88; allowed bits 0..2"),
+    )
+    for recs, message in cases:
+        for order in (recs, [recs[0], *recs[1:-1][::-1], recs[-1]]):
+            with pytest.raises(DecodeError) as info:
+                decode_state(reseal(order))
+            assert str(info.value) == message
+
+
+def test_decoded_arrays_are_fresh_and_writable() -> None:
+    """Decoded arrays own their memory: writing one changes neither the payload nor a later decode."""
+    payload = _state_payload(15)
+    first, again = decode_state(payload), decode_state(payload)
+    for f in ("q", "dq", "tau", "temperature", "flags", "quat", "gyro", "acc", "foot_force"):
+        a = getattr(first, f)
+        assert a.flags.writeable and a.dtype == (np.uint8 if f in ("temperature", "flags") else np.float64)
+        a[...] = 0
+        assert getattr(again, f).any() or f == "flags", f
+    assert encode_state(decode_state(payload)) == payload
+    cmd_payload = _cmd_payload(16)
+    cmd = decode_command(cmd_payload)
+    cmd.p_des[...] = 0.0
+    assert encode_command(decode_command(cmd_payload)) == cmd_payload
+
+
 # --- Stale and restart rules --------------------------------------------------------------------
 
 
