@@ -15,7 +15,8 @@ Per tick, from the estimated base pose and velocity and the measured joint angle
   axis included).
 * ``p_feet_world``: foot-sphere centres [m]; ``p_contact_world``: the sphere's lowest point
   (centre − r e_z), where a flat-ground force acts.
-* ``J_feet_base``: d p_foot_base / d q_leg [m/rad] (closed form, ``go2.kinematics``).
+* ``J_feet_base``: d p_foot_base / d q_leg [m/rad] (closed form, with ``p_feet_base`` from one
+  ``go2.kinematics.feet_kinematics_base`` call).
 * ``tau_bias``: joint-space bias C(q, q̇) + g(q) on the 12 leg dofs [N·m], interface order:
   the torques that hold the legs' own weight (and velocity terms) at zero joint acceleration.
 * On the model: ``joint_damping``, ``joint_frictionloss``: viscous [N·m·s/rad] and dry [N·m]
@@ -30,10 +31,11 @@ import mujoco
 import numpy as np
 
 from go2.constants import N_LEGS, N_MOTORS
-from go2.kinematics import feet_jacobians_base, feet_positions_base
+from go2.kinematics import feet_kinematics_base
 from go2.model import RobotConfig, build_robot, indices
 
-_CINERT_INDEX = ((0, 3, 4), (3, 1, 5), (4, 5, 2))  # cinert [xx, yy, zz, xy, xz, yz] → 3×3
+# cinert [xx, yy, zz, xy, xz, yz, ...] → symmetric 3×3 (fancy indexing: a fresh array).
+_CINERT_INDEX = np.array([[0, 3, 4], [3, 1, 5], [4, 5, 2]])
 
 
 class RobotModelError(ValueError):
@@ -67,7 +69,7 @@ class RobotModel:
         self.model = build_robot(cfg)
         self.data = mujoco.MjData(self.model)
         self.idx = indices(self.model)
-        m, idx = self.model, self.idx
+        m, d, idx = self.model, self.data, self.idx
         base = idx.base_body
         self._robot_bodies = np.array(
             [b for b in range(m.nbody) if _is_below(m, b, base)], dtype=np.int64
@@ -77,9 +79,24 @@ class RobotModel:
         self.joint_damping = np.array(m.dof_damping[idx.dof_adr], dtype=float)
         self.joint_frictionloss = np.array(m.dof_frictionloss[idx.dof_adr], dtype=float)
         self.joint_armature = np.array(m.dof_armature[idx.dof_adr], dtype=float)
-        self._qa = idx.base_qpos_adr
-        self._va = idx.base_dof_adr
         self._bias = np.zeros(m.nv)
+        # Per-tick fast path: views into ``self.data`` (valid as long as it lives) and index
+        # objects built once, so that update() neither re-fetches MjData attributes nor builds
+        # index arrays. Every array update() returns is still a fresh one.
+        qa, va = idx.base_qpos_adr, idx.base_dof_adr
+        self._qpos_base_pos = d.qpos[qa : qa + 3]
+        self._qpos_base_quat = d.qpos[qa + 3 : qa + 7]
+        self._qvel_base_lin = d.qvel[va : va + 3]  # free joint: linear velocity, world frame
+        self._qvel_base_ang = d.qvel[va + 3 : va + 6]  # angular velocity, body frame
+        self._qpos, self._qvel = d.qpos, d.qvel
+        self._qpos_adr, self._dof_adr = idx.qpos_adr, idx.dof_adr
+        self._cinert, self._robot_rows = d.cinert, _rows(self._robot_bodies)
+        self._xpos_base, self._xmat_base = d.xpos[base], d.xmat[base]
+        self._subtree_com_base, self._subtree_linvel_base = d.subtree_com[base], d.subtree_linvel[base]
+        # Sphere centre → lowest point (centre − r e_z, r = foot_radius_m at construction);
+        # subtracting 0 from x and y leaves them exactly as they are.
+        self._contact_offset = np.zeros((N_LEGS, 3))
+        self._contact_offset[:, 2] = self.foot_radius_m
 
     def update(
         self,
@@ -100,41 +117,43 @@ class RobotModel:
         dq = np.asarray(dq, dtype=float)
         if q.shape != (N_MOTORS,) or dq.shape != (N_MOTORS,):
             raise RobotModelError(f"q, dq: shapes {q.shape}, {dq.shape} are not allowed (need ({N_MOTORS},))")
-        m, d, idx = self.model, self.data, self.idx
-        qa, va = self._qa, self._va
-        d.qpos[qa : qa + 3] = p_base_world
-        d.qpos[qa + 3 : qa + 7] = quat_wxyz
-        d.qpos[idx.qpos_adr] = q
-        d.qvel[va : va + 3] = v_base_world  # free joint: linear velocity in the world frame
-        d.qvel[va + 3 : va + 6] = w_base  # angular velocity in the body frame
-        d.qvel[idx.dof_adr] = dq
+        m, d = self.model, self.data
+        self._qpos_base_pos[:] = p_base_world
+        self._qpos_base_quat[:] = quat_wxyz
+        self._qpos[self._qpos_adr] = q
+        self._qvel_base_lin[:] = v_base_world
+        self._qvel_base_ang[:] = w_base
+        self._qvel[self._dof_adr] = dq
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
         mujoco.mj_rne(m, d, 0, self._bias)
         mujoco.mj_subtreeVel(m, d)
-        base = idx.base_body
-        ci = d.cinert[self._robot_bodies].sum(axis=0)
-        I_com = np.array([[ci[k] for k in row] for row in _CINERT_INDEX])
-        R = d.xmat[base].reshape(3, 3).copy()
-        p_base = d.xpos[base].copy()
-        p_feet_base = feet_positions_base(q)
+        ci = np.add.reduce(self._cinert[self._robot_rows], axis=0)
+        R = self._xmat_base.reshape(3, 3).copy()
+        p_base = self._xpos_base.copy()
+        p_feet_base, J_feet_base = feet_kinematics_base(q)
         p_feet_world = p_base + p_feet_base @ R.T
-        p_contact = p_feet_world.copy()
-        p_contact[:, 2] -= self.foot_radius_m
         return ModelState(
             mass_kg=self.mass_kg,
-            p_com_world=d.subtree_com[base].copy(),
-            v_com_world=d.subtree_linvel[base].copy(),
-            I_com_world=I_com,
+            p_com_world=self._subtree_com_base.copy(),
+            v_com_world=self._subtree_linvel_base.copy(),
+            I_com_world=ci[_CINERT_INDEX],
             p_base_world=p_base,
             R_world_base=R,
             p_feet_base=p_feet_base,
             p_feet_world=p_feet_world,
-            p_contact_world=p_contact,
-            J_feet_base=feet_jacobians_base(q),
-            tau_bias=self._bias[idx.dof_adr].copy(),
+            p_contact_world=p_feet_world - self._contact_offset,
+            J_feet_base=J_feet_base,
+            tau_bias=self._bias[self._dof_adr],  # fancy indexing: a copy
         )
+
+
+def _rows(bodies: np.ndarray) -> slice | np.ndarray:
+    """An index for ``bodies``' rows: a slice where they are consecutive (a view, no gather)."""
+    if len(bodies) and np.array_equal(bodies, np.arange(bodies[0], bodies[0] + len(bodies))):
+        return slice(int(bodies[0]), int(bodies[0]) + len(bodies))
+    return bodies
 
 
 def _is_below(m: mujoco.MjModel, body: int, root: int) -> bool:

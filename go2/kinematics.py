@@ -8,7 +8,11 @@ hip joint at ``HIP_OFFSET[leg]`` about x (q0) → thigh joint at (0, ±0.0955, 0
     a_x = −L1 s1 + fx c12 + fz s12,   a_z = −L1 c1 − fx s12 + fz c12
     p_foot_base = hip + (a_x, d c0 − a_z s0, d s0 + a_z c0)
 
-These run every 2 ms tick: scalar ``math`` only, one array allocated per result.
+These run every 2 ms tick (the robot model, the estimator, every swing leg's IK), so they
+are written for small-input speed: scalar ``math`` on Python floats (cheaper than numpy
+ufuncs on 3- or 4-element arrays), the joint angles read once with ``tolist()``, results
+gathered in a flat Python list and turned into one fresh array per result.
+:func:`feet_kinematics_base` gives positions and Jacobians from one set of sines and cosines.
 """
 
 from __future__ import annotations
@@ -31,12 +35,21 @@ _L2 = math.hypot(_FX, _FZ)  # effective calf length to the foot centre [m]
 _GAMMA = math.atan2(-_FX, -_FZ)
 _HIP = tuple(tuple(float(v) for v in HIP_OFFSET[leg]) for leg in LEGS)
 _D = tuple(THIGH_OFFSET_Y if leg[1] == "L" else -THIGH_OFFSET_Y for leg in LEGS)
+# Per leg: hip offset x, y, z [m] and the signed thigh offset d [m], as Python floats.
+_LEG_CONST = tuple((h[0], h[1], h[2], d) for h, d in zip(_HIP, _D, strict=True))
+_HOME = tuple(tuple(float(v) for v in HOME_Q[3 * k : 3 * k + 3]) for k in range(4))
 _RANGE = tuple(
     tuple((float(JOINT_RANGE[3 * k + j, 0]), float(JOINT_RANGE[3 * k + j, 1])) for j in range(3))
     for k in range(4)
 )
 _RANGE_TOL = 1e-9  # [rad] slack on joint limits when judging an IK solution
 _TWO_PI = 2.0 * math.pi
+# A joint range (with its slack) this much narrower than 2π holds at most one angle + 2πk, far
+# beyond the rounding of angle + 2πk for the bounded angles (atan2/acos sums) the IK wraps [rad].
+_NARROW_RANGE = _TWO_PI - 1e-6
+# IK: the knee law's denominator 2 L1 L2 [m²] and the reach bounds [m].
+_TWO_L1L2 = 2.0 * _L1 * _L2
+_REACH_MIN, _REACH_MAX = abs(_L1 - _L2), _L1 + _L2
 
 
 def _check_leg(leg: int) -> None:
@@ -44,82 +57,103 @@ def _check_leg(leg: int) -> None:
         raise KinematicsError(f"leg: {leg!r} is not allowed (0..3 = FR, FL, RR, RL)")
 
 
-def _fk_into(leg: int, q0: float, q1: float, q2: float, out: np.ndarray) -> None:
+def _angles(q: np.ndarray) -> list[float]:
+    """The joint angles as Python floats (one conversion instead of 12 indexings)."""
+    return np.asarray(q, dtype=float).tolist()
+
+
+def _leg_into(leg: int, q0: float, q1: float, q2: float, pos: list[float] | None, jac: list[float] | None) -> None:
+    """Append one leg's foot centre [m] (3 values) to ``pos`` and its foot Jacobian [m/rad]
+    (9 values, row-major 3×3, columns hip, thigh, calf) to ``jac``; ``None`` skips either.
+
+    Position: the module docstring's formula. Jacobian: d/dq0 is the rotation about x of
+    (a_x, d, a_z); d/dq1 = Rx(q0) (a_z, 0, −a_x); d/dq2 = Rx(q0) (b_z, 0, −b_x), with b the
+    calf→foot vector in the thigh-joint plane.
+    """
+    hx, hy, hz, d = _LEG_CONST[leg]
     c0, s0 = math.cos(q0), math.sin(q0)
     c1, s1 = math.cos(q1), math.sin(q1)
     q12 = q1 + q2
     c12, s12 = math.cos(q12), math.sin(q12)
-    ax = -_L1 * s1 + _FX * c12 + _FZ * s12
-    az = -_L1 * c1 - _FX * s12 + _FZ * c12
-    d = _D[leg]
-    h = _HIP[leg]
-    out[0] = h[0] + ax
-    out[1] = h[1] + d * c0 - az * s0
-    out[2] = h[2] + d * s0 + az * c0
-
-
-def _jac_into(leg: int, q0: float, q1: float, q2: float, out: np.ndarray) -> None:
-    c0, s0 = math.cos(q0), math.sin(q0)
-    c1, s1 = math.cos(q1), math.sin(q1)
-    q12 = q1 + q2
-    c12, s12 = math.cos(q12), math.sin(q12)
-    bx = _FX * c12 + _FZ * s12  # calf→foot vector in the thigh-joint plane
-    bz = -_FX * s12 + _FZ * c12
-    ax = -_L1 * s1 + bx
-    az = -_L1 * c1 + bz
-    d = _D[leg]
-    # d/dq0: rotation about x of (ax, d, az).
-    out[0, 0] = 0.0
-    out[1, 0] = -d * s0 - az * c0
-    out[2, 0] = d * c0 - az * s0
-    # d/dq1 = Rx(q0) (az, 0, -ax); d/dq2 = Rx(q0) (bz, 0, -bx).
-    out[0, 1] = az
-    out[1, 1] = ax * s0
-    out[2, 1] = -ax * c0
-    out[0, 2] = bz
-    out[1, 2] = bx * s0
-    out[2, 2] = -bx * c0
+    if pos is not None:
+        ax = -_L1 * s1 + _FX * c12 + _FZ * s12
+        az = -_L1 * c1 - _FX * s12 + _FZ * c12
+        pos += (hx + ax, hy + d * c0 - az * s0, hz + d * s0 + az * c0)
+    if jac is not None:
+        bx = _FX * c12 + _FZ * s12
+        bz = -_FX * s12 + _FZ * c12
+        ax = -_L1 * s1 + bx
+        az = -_L1 * c1 + bz
+        jac += (
+            0.0, az, bz,
+            -d * s0 - az * c0, ax * s0, bx * s0,
+            d * c0 - az * s0, -ax * c0, -bx * c0,
+        )  # fmt: skip
 
 
 def foot_position_base(leg: int, q_leg: np.ndarray) -> np.ndarray:
     """Foot-sphere centre in the base frame [m], (3,). leg 0..3 = FR, FL, RR, RL; q_leg [rad]."""
     _check_leg(leg)
-    out = np.empty(3)
-    _fk_into(leg, float(q_leg[0]), float(q_leg[1]), float(q_leg[2]), out)
-    return out
+    pos: list[float] = []
+    _leg_into(leg, float(q_leg[0]), float(q_leg[1]), float(q_leg[2]), pos, None)
+    return np.array(pos)
 
 
 def foot_jacobian_base(leg: int, q_leg: np.ndarray) -> np.ndarray:
     """d p_foot_base / d q_leg [m/rad], (3, 3); columns hip, thigh, calf."""
     _check_leg(leg)
-    out = np.empty((3, 3))
-    _jac_into(leg, float(q_leg[0]), float(q_leg[1]), float(q_leg[2]), out)
-    return out
+    jac: list[float] = []
+    _leg_into(leg, float(q_leg[0]), float(q_leg[1]), float(q_leg[2]), None, jac)
+    return np.array(jac).reshape(3, 3)
 
 
 def feet_positions_base(q: np.ndarray) -> np.ndarray:
     """All four foot centres in the base frame [m], (4, 3), from the 12 joint angles (interface order)."""
-    out = np.empty((4, 3))
+    v = _angles(q)
+    pos: list[float] = []
     for leg in range(4):
-        _fk_into(leg, float(q[3 * leg]), float(q[3 * leg + 1]), float(q[3 * leg + 2]), out[leg])
-    return out
+        _leg_into(leg, v[3 * leg], v[3 * leg + 1], v[3 * leg + 2], pos, None)
+    return np.array(pos).reshape(4, 3)
 
 
 def feet_jacobians_base(q: np.ndarray) -> np.ndarray:
     """All four foot Jacobians in the base frame [m/rad], (4, 3, 3)."""
-    out = np.empty((4, 3, 3))
+    v = _angles(q)
+    jac: list[float] = []
     for leg in range(4):
-        _jac_into(leg, float(q[3 * leg]), float(q[3 * leg + 1]), float(q[3 * leg + 2]), out[leg])
-    return out
+        _leg_into(leg, v[3 * leg], v[3 * leg + 1], v[3 * leg + 2], None, jac)
+    return np.array(jac).reshape(4, 3, 3)
+
+
+def feet_kinematics_base(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(feet_positions_base(q), feet_jacobians_base(q))`` from one evaluation of the leg trig.
+
+    The same values as the two separate calls; (4, 3) [m] and (4, 3, 3) [m/rad], fresh arrays.
+    """
+    v = _angles(q)
+    pos: list[float] = []
+    jac: list[float] = []
+    for leg in range(4):
+        _leg_into(leg, v[3 * leg], v[3 * leg + 1], v[3 * leg + 2], pos, jac)
+    return np.array(pos).reshape(4, 3), np.array(jac).reshape(4, 3, 3)
 
 
 def _wrap_into_range(angle: float, lo: float, hi: float, guess: float) -> float | None:
-    """The representative angle + 2πk inside [lo, hi] closest to ``guess``; None if none is."""
+    """The representative angle + 2πk inside [lo, hi] closest to ``guess``; None if none is.
+
+    Candidates are k = k0, k0 + 1, k0 + 2 with k0 = ⌊(lo − angle) / 2π⌋; the first of equally
+    close ones wins. Fast path: on a range narrower than 2π (every Go2 joint) that already holds
+    ``angle``, k = 0 is among the candidates and the only one in range (the others are 2π away),
+    so it is the answer without the search (``+ 0.0``: that candidate, bit for bit).
+    """
+    lo_tol, hi_tol = lo - _RANGE_TOL, hi + _RANGE_TOL
+    if lo_tol <= angle <= hi_tol and hi_tol - lo_tol < _NARROW_RANGE:
+        return angle + 0.0
     best = None
     k0 = math.floor((lo - angle) / _TWO_PI)
-    for k in range(k0, k0 + 3):
+    for k in (k0, k0 + 1, k0 + 2):
         a = angle + k * _TWO_PI
-        if lo - _RANGE_TOL <= a <= hi + _RANGE_TOL and (best is None or abs(a - guess) < abs(best - guess)):
+        if lo_tol <= a <= hi_tol and (best is None or abs(a - guess) < abs(best - guess)):
             best = a
     return best
 
@@ -138,15 +172,14 @@ def leg_ik(leg: int, p_foot_base: np.ndarray, q_guess: np.ndarray | None = None)
     """
     _check_leg(leg)
     if q_guess is None:
-        g0, g1, g2 = (float(v) for v in HOME_Q[3 * leg : 3 * leg + 3])
+        g0, g1, g2 = _HOME[leg]
     else:
         g0, g1, g2 = float(q_guess[0]), float(q_guess[1]), float(q_guess[2])
-    h = _HIP[leg]
-    d = _D[leg]
-    rx = float(p_foot_base[0]) - h[0]
-    ry = float(p_foot_base[1]) - h[1]
-    rz = float(p_foot_base[2]) - h[2]
-    if not all(math.isfinite(v) for v in (rx, ry, rz)):
+    hx, hy, hz, d = _LEG_CONST[leg]
+    rx = float(p_foot_base[0]) - hx
+    ry = float(p_foot_base[1]) - hy
+    rz = float(p_foot_base[2]) - hz
+    if not (math.isfinite(rx) and math.isfinite(ry) and math.isfinite(rz)):
         raise KinematicsError(f"p_foot_base: {tuple(p_foot_base)!r} is not allowed (finite)")
 
     # Knee: |(a_x, a_z)|² = L1² + L2² + 2 L1 L2 cos(q2 + γ).
@@ -155,35 +188,40 @@ def leg_ik(leg: int, p_foot_base: np.ndarray, q_guess: np.ndarray | None = None)
     if az2 < 0.0:
         raise KinematicsError(f"{_where(leg, p_foot_base)}: closer than {abs(d):.4f} m to the hip axis")
     r2 = rx * rx + az2
-    c_knee = (r2 - _L1 * _L1 - _L2 * _L2) / (2.0 * _L1 * _L2)
+    c_knee = (r2 - _L1 * _L1 - _L2 * _L2) / _TWO_L1L2
     if not -1.0 - 1e-12 <= c_knee <= 1.0 + 1e-12:
         raise KinematicsError(
             f"{_where(leg, p_foot_base)}: distance {math.sqrt(r2):.4f} m "
-            f"outside reach [{abs(_L1 - _L2):.4f}, {_L1 + _L2:.4f}] m"
+            f"outside reach [{_REACH_MIN:.4f}, {_REACH_MAX:.4f}] m"
         )
     c_knee = min(1.0, max(-1.0, c_knee))
     knee = math.acos(c_knee)
     r_hip, r_thigh, r_calf = _RANGE[leg]
-    best: tuple[float, float, float] | None = None
-    best_cost = math.inf
-    az_abs = math.sqrt(az2)
-    for az in (-az_abs, az_abs):
-        q0 = _wrap_into_range(math.atan2(rz, ry) - math.atan2(az, d), r_hip[0], r_hip[1], g0)
-        if q0 is None:
-            continue
-        for q2_raw in (-knee - _GAMMA, knee - _GAMMA):
-            q2 = _wrap_into_range(q2_raw, r_calf[0], r_calf[1], g2)
-            if q2 is None:
-                continue
-            # Knee vector in the thigh frame, then q1 from angle(a) = angle(w) − q1 in (x, z).
+    # The calf angle does not depend on the hip branch: wrap both knee signs once.
+    calf: list[tuple[float, float, float]] = []
+    for q2_raw in (-knee - _GAMMA, knee - _GAMMA):
+        q2 = _wrap_into_range(q2_raw, r_calf[0], r_calf[1], g2)
+        if q2 is not None:
+            # Knee vector in the thigh frame, for q1 from angle(a) = angle(w) − q1 in (x, z).
             c2, s2 = math.cos(q2), math.sin(q2)
             wx = _FX * c2 + _FZ * s2
             wz = -_L1 - _FX * s2 + _FZ * c2
-            q1_raw = math.atan2(wz, wx) - math.atan2(az, rx)
-            q1 = _wrap_into_range(q1_raw, r_thigh[0], r_thigh[1], g1)
+            calf.append((q2, math.atan2(wz, wx), (q2 - g2) ** 2))
+    best: tuple[float, float, float] | None = None
+    best_cost = math.inf
+    az_abs = math.sqrt(az2)
+    hip_dir = math.atan2(rz, ry)
+    for az in (-az_abs, az_abs):
+        q0 = _wrap_into_range(hip_dir - math.atan2(az, d), r_hip[0], r_hip[1], g0)
+        if q0 is None:
+            continue
+        cost0 = (q0 - g0) ** 2
+        thigh_dir = math.atan2(az, rx)
+        for q2, w_dir, cost2 in calf:
+            q1 = _wrap_into_range(w_dir - thigh_dir, r_thigh[0], r_thigh[1], g1)
             if q1 is None:
                 continue
-            cost = (q0 - g0) ** 2 + (q1 - g1) ** 2 + (q2 - g2) ** 2
+            cost = cost0 + (q1 - g1) ** 2 + cost2
             if cost < best_cost:
                 best, best_cost = (q0, q1, q2), cost
     if best is None:
@@ -194,6 +232,7 @@ def leg_ik(leg: int, p_foot_base: np.ndarray, q_guess: np.ndarray | None = None)
 __all__ = [
     "KinematicsError",
     "feet_jacobians_base",
+    "feet_kinematics_base",
     "feet_positions_base",
     "foot_jacobian_base",
     "foot_position_base",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 import pytest
@@ -9,7 +11,9 @@ import pytest
 from go2.constants import HOME_Q, JOINT_RANGE
 from go2.kinematics import (
     KinematicsError,
+    _wrap_into_range,
     feet_jacobians_base,
+    feet_kinematics_base,
     feet_positions_base,
     foot_jacobian_base,
     foot_position_base,
@@ -128,3 +132,36 @@ def test_ik_raises_when_unreachable():
         foot_position_base(4, HOME_Q[:3])
     with pytest.raises(KinematicsError, match="finite"):
         leg_ik(2, np.array([np.nan, 0.0, -0.2]))
+
+
+def test_feet_kinematics_is_positions_and_jacobians_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for _ in range(N_SAMPLES):
+        q = _random_q(rng)
+        p, jac = feet_kinematics_base(q)
+        np.testing.assert_array_equal(p, feet_positions_base(q))
+        np.testing.assert_array_equal(jac, feet_jacobians_base(q))
+        assert p.shape == (4, 3) and jac.shape == (4, 3, 3)
+        assert not np.shares_memory(p, feet_kinematics_base(q)[0])
+    np.testing.assert_array_equal(feet_positions_base(list(HOME_Q)), feet_positions_base(HOME_Q))
+
+
+def _wrap_reference(angle: float, lo: float, hi: float, guess: float) -> float | None:
+    """The range wrap without its fast path: search the three candidates."""
+    best = None
+    k0 = math.floor((lo - angle) / (2.0 * math.pi))
+    for k in range(k0, k0 + 3):
+        a = angle + k * (2.0 * math.pi)
+        if lo - 1e-9 <= a <= hi + 1e-9 and (best is None or abs(a - guess) < abs(best - guess)):
+            best = a
+    return best
+
+
+def test_wrap_into_range_fast_path_matches_the_search():
+    rng = np.random.default_rng(5)
+    ranges = [tuple(r) for r in JOINT_RANGE[:6]] + [(-4.0, 4.0), (-0.5, 0.5)]  # narrow and wide
+    for lo, hi in ranges:
+        for angle in list(rng.uniform(-4 * math.pi, 4 * math.pi, 400)) + [lo, hi, lo - 1e-9, hi + 1e-9, -0.0]:
+            guess = float(rng.uniform(lo, hi))
+            got, ref = _wrap_into_range(float(angle), lo, hi, guess), _wrap_reference(float(angle), lo, hi, guess)
+            assert (got is None and ref is None) or (got is not None and ref is not None and got == ref)

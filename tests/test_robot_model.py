@@ -132,3 +132,20 @@ def test_bad_shapes_are_refused(robot: RobotModel) -> None:
     ms = robot.update(c["p"], c["quat"], c["v"], c["w"], c["q"], c["dq"])
     with pytest.raises(RobotModelError, match="f_world"):
         stance_torques(ms, np.zeros((2, 3)))
+
+
+def test_update_returns_fresh_arrays(robot: RobotModel) -> None:
+    """update() reuses one MjData and cached views into it; what it returns must not alias them
+    (callers keep ModelStates across ticks), and the inertia is exactly the sum of the bodies' cinert."""
+    c1, c2 = _random_config(np.random.default_rng(300)), _random_config(np.random.default_rng(301))
+    ms1 = robot.update(c1["p"], c1["quat"], c1["v"], c1["w"], c1["q"], c1["dq"])
+    kept = {k: np.array(v, copy=True) for k, v in vars(ms1).items() if isinstance(v, np.ndarray)}
+    ms2 = robot.update(c2["p"], c2["quat"], c2["v"], c2["w"], c2["q"], c2["dq"])
+    for k, v in kept.items():
+        np.testing.assert_array_equal(getattr(ms1, k), v, err_msg=k)
+        assert not np.shares_memory(getattr(ms1, k), getattr(ms2, k)), k
+    m, d = _reference_data(c2)
+    ci = d.cinert[1 : m.nbody].sum(axis=0)
+    I_ref = np.array([[ci[0], ci[3], ci[4]], [ci[3], ci[1], ci[5]], [ci[4], ci[5], ci[2]]])
+    np.testing.assert_array_equal(ms2.I_com_world, I_ref)
+    np.testing.assert_array_equal(ms2.p_contact_world[:, :2], ms2.p_feet_world[:, :2])
