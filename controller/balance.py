@@ -55,6 +55,7 @@ import numpy as np
 from controller.force_qp import ForceQP, ForceQPConfig, QPResult
 from controller.robot_model import ModelState, RobotModel, stance_torques
 from controller.schedule import PhasePlan
+from controller.selector import CertifiedRegion, network_may_act, outside_box
 from controller.so3 import hat, yaw_rot
 from controller.stand import JointCommand
 from controller.vbl import (
@@ -175,6 +176,9 @@ class BalanceMemory:
     yaw_d: float | None = None
     riccati_job: SignRiccati | None = None  # the periodic re-solve in progress
     riccati_job_JiRt: np.ndarray = field(default_factory=lambda: np.eye(3))  # J⁻¹R_dᵀ at its start
+    selector_pair: str | None = None  # the two-leg phase the selector's latch belongs to
+    selector_why: str = ""  # why the teacher took over from the network in it ("" : it did not)
+    selector_left: bool = False  # the error left the box under the teacher in it (four legs asked)
 
 
 @dataclass(frozen=True)
@@ -212,6 +216,8 @@ class BalanceOutput:
     failure: str
     failed: bool
     support: np.ndarray
+    selector: str = ""  # the selector's decision of this tick, if it made one ("" : none)
+    leave_two_leg: str = ""  # why the error left the Table I box under the teacher ("" : it did not)
 
 
 @dataclass(frozen=True)
@@ -297,13 +303,18 @@ class BalanceController:
     """
 
     def __init__(
-        self, cfg: BalanceConfig, robot: RobotModel, networks: dict[str, DuPolicy] | None = None
+        self,
+        cfg: BalanceConfig,
+        robot: RobotModel,
+        networks: dict[str, DuPolicy] | None = None,
+        regions: dict[str, CertifiedRegion | None] | None = None,
     ) -> None:
         self.cfg = cfg
         self._damping = robot.joint_damping.copy()
         self._frictionloss = robot.joint_frictionloss.copy()
         self.qp = ForceQP(cfg.qp_config())
         self.networks = dict(networks or {})
+        self.regions = dict(regions or {})  # per pair: the network's certified region (None: box only)
         self.mem = BalanceMemory()
         self._JiRt = np.eye(3)
         self._Q_R = {
@@ -406,6 +417,9 @@ class BalanceController:
         e = error_state(x, ref)
 
         failure = ""
+        selector = leave = ""
+        if int(support.sum()) != 2:
+            mem.selector_pair, mem.selector_why, mem.selector_left = None, "", False
         riccati_solved = False
         qp_res: QPResult | None = None
         source = "qp"
@@ -431,12 +445,18 @@ class BalanceController:
                         failure = ric_fail
                     self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
                 else:
-                    B = input_matrix(body.mass_kg, self._JiRt, p_contact[support] - body.p_com_world)
+                    # B is built below if the QP runs (a network's tick does not need it), with the
+                    # J⁻¹R_dᵀ held before this tick's refresh.
+                    B, JiRt = None, self._JiRt
                     riccati_solved = self._refresh_riccati(body, ref, r, f_ref4[loaded], support, loaded)
                 mem.ticks_since_riccati += 1
                 f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
                 if mem.P is not None:
                     net = self.networks.get(plan.pair) if plan.pair is not None else None
+                    if net is not None and int(support.sum()) == 2 and not ramp.any():
+                        selector = self._select(plan.pair, e)  # type: ignore[arg-type]
+                        if mem.selector_why:
+                            net = None  # the teacher, for the rest of this two-leg phase
                     if net is not None and int(support.sum()) == 2 and not ramp.any():
                         du = np.asarray(net(e), dtype=float).reshape(2, 3)
                         f_try = np.zeros((N_LEGS, 3))
@@ -449,6 +469,8 @@ class BalanceController:
                         delta_f = f_world - f_base
                         source = "nn"
                     else:
+                        if B is None:
+                            B = input_matrix(body.mass_kg, JiRt, p_contact[support] - body.p_com_world)
                         qp_res = self.qp.solve(e, mem.P, B, f_ref, support, mem.delta_f_prev)
                         if qp_res.ok:
                             f_world, delta_f = qp_res.f_world, qp_res.delta_f
@@ -469,6 +491,9 @@ class BalanceController:
             mem.f_prev = f_world.copy()
             mem.delta_f_prev = delta_f.copy()
         failed = mem.fail_count >= cfg.qp_fail_limit
+        if int(support.sum()) == 2 and source != "nn" and not mem.selector_left:
+            leave = outside_box(e)
+            mem.selector_left = bool(leave)
         jc = self._joint_command(plan, ms, f_world, q, dq)
         out = BalanceOutput(
             ref=ref,
@@ -481,8 +506,23 @@ class BalanceController:
             failure=failure,
             failed=failed,
             support=support,
+            selector=selector,
+            leave_two_leg=leave,
         )
         return jc, out
+
+    def _select(self, pair: str, e: np.ndarray) -> str:
+        """The selector's safety rule (:mod:`controller.selector`) for a network tick: latches the
+        teacher for the rest of this two-leg phase when e leaves the box or the certified region.
+        Returns the decision made now ("" if none)."""
+        mem = self.mem
+        if mem.selector_pair != pair:
+            mem.selector_pair, mem.selector_why, mem.selector_left = pair, "", False
+        if mem.selector_why:
+            return ""
+        why = network_may_act(e, self.regions.get(pair))
+        mem.selector_why = why
+        return f"teacher for the rest of this two-leg phase: {why}" if why else ""
 
     def shift_height_reference(self, dz: float) -> None:
         """Move the held CoM height reference by dz [m]: the estimate was corrected by dz (the

@@ -33,7 +33,10 @@ swing feet), ``/u`` (f_world 4×3 flattened), ``/qp``, ``/mode``, and ``/payload
 payload estimate changes; with the gait also ``/gait/step`` (each planned step), ``/gait/wait``
 (why a step waits), ``/gait/touchdown`` (``{"t", "leg", "target": [x, y, z], "step",
 "foothold_id", "foot_est"}`` per landed foot, the target the foothold's top centre) and
-``/gait/correction`` (the base height correction).
+``/gait/correction`` (the base height correction); with ``nn`` also ``/selector`` (the selector's
+decisions, :mod:`controller.selector`: each network's checks when loaded, the teacher taking over
+from a network whose error left the Table I box or its certified region, four legs asked when
+the error left the box under the teacher).
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ from controller.payload import (
 )
 from controller.robot_model import ModelState, RobotModel
 from controller.schedule import Mode, Phase, ScheduleConfig, ScheduleEvents, ScheduleState
+from controller.selector import CertifiedRegion
 from controller.so3 import rot_to_quat
 from estimator.config import EstimatorConfig
 from estimator.kf import Estimate, LegKalmanEstimator
@@ -164,7 +168,8 @@ class ControllerMemory:
     four_leg_only: bool = False  # asked once: no further two-leg phase
 
 
-def _load_networks(cfg: ControllerConfig) -> dict[str, DuPolicy]:
+def _load_networks(cfg: ControllerConfig) -> tuple[dict[str, DuPolicy], dict[str, CertifiedRegion | None]]:
+    """The network of each pair and its certified region (None: its certificate certifies nothing)."""
     if not cfg.nn_models:
         raise ControllerError(
             "policy: 'nn' needs a trained network per pair (nn_models is empty; "
@@ -173,36 +178,49 @@ def _load_networks(cfg: ControllerConfig) -> dict[str, DuPolicy]:
     from controller.nn_policy import ModelError, load_model  # noqa: PLC0415 (only for nn)
 
     nets: dict[str, DuPolicy] = {}
+    regions: dict[str, CertifiedRegion | None] = {}
     for pair, path in cfg.nn_models:
         try:
-            policy, _cert, meta = load_model(path)
+            policy, cert, meta = load_model(path)
         except ModelError as exc:
             raise ControllerError(f"nn_models[{pair}]: {exc}") from None
         if meta.get("pair") not in (None, pair):
             raise ControllerError(f"nn_models[{pair}]: {path} is a network for {meta.get('pair')!r}")
         nets[pair] = policy
+        regions[pair] = CertifiedRegion.from_certificate(cert, policy.e_scale)
     missing = [p for p in PAIRS if p not in nets]
     if missing:
         raise ControllerError(f"nn_models: no network for {', '.join(missing)}; allowed: one per pair")
-    return nets
+    return nets, regions
 
 
 class Controller:
     def __init__(self, cfg: ControllerConfig) -> None:
         self.cfg = cfg
         self.mem = ControllerMemory()
+        self._info: dict[str, dict] = {}  # the last step_command's log records (take_log)
+        self.selector_log = []  # the selector's decisions (nn): loaded networks, teacher take-overs
+        self._selector_pending: list[dict] = []  # decisions not yet logged (one /selector per tick)
         self.robot: RobotModel | None = None
         self.estimator: LegKalmanEstimator | None = None
         self.teacher: BalanceController | None = None
         self.collector = Collector(cfg.collect, cfg.balance) if cfg.collect is not None else None
         if cfg.policy in ("vbl", "nn"):
-            networks = _load_networks(cfg) if cfg.policy == "nn" else None
+            networks, regions = _load_networks(cfg) if cfg.policy == "nn" else (None, None)
+            # What the selector's safety rule checks for each network (logged on the first tick).
+            self.selector_log: list[dict] = [
+                {"t": 0.0, "pair": pair, "event": "loaded",
+                 "why": "certified region and Table I box" if region is not None
+                 else "Table I box only: the network's certificate certifies no region"}
+                for pair, region in (regions or {}).items()
+            ]
+            self._selector_pending = list(self.selector_log)
             self.robot = RobotModel()
             # Walking rolls the stance feet far enough to matter for odometry (controller.gait.RollingFeet).
             rolling = cfg.gait is not None and cfg.gait.rolling_odometry
             kin = gaitseq.RollingFeet(cfg.gait.foot_radius_m) if rolling else None  # type: ignore[union-attr]
             self.estimator = LegKalmanEstimator(cfg.estimator, kinematics=kin)
-            self.teacher = BalanceController(cfg.balance, self.robot, networks)
+            self.teacher = BalanceController(cfg.balance, self.robot, networks, regions)
             self.mem.payload = PayloadEstimate(mass_kg=self.robot.mass_kg)
 
     @property
@@ -286,8 +304,21 @@ class Controller:
 
     def step(self, st: wire.State, footholds: bytes | None = None) -> tuple[JointCommand, dict[str, dict]]:
         """One control tick. Returns the command and log records ``{topic: message}``."""
+        jc = self.step_command(st, footholds)
+        return jc, self.take_log()
+
+    def take_log(self) -> dict[str, dict]:
+        """The log records of the last :meth:`step_command` ``{topic: message}``, built now (once)."""
+        info, self._info = self._info, {}
+        return {k: (v.build() if isinstance(v, _Later) else v) for k, v in info.items()}
+
+    def step_command(self, st: wire.State, footholds: bytes | None = None) -> JointCommand:
+        """One control tick: the command only. Its log records are built by :meth:`take_log`,
+        which a runner calls after it has sent the command (~60 µs off the state-to-command path);
+        each record still holds this tick's values."""
         self.mem.t = st.tick * TICK_UNIT_S
         info: dict[str, dict] = {}
+        self._info = info
         if self.mem.stand is None:
             self.mem.stand = StandMemory(t0=self.mem.t, q0=np.asarray(st.q, dtype=float).copy())
             self._switch(Mode.STAND, "start")
@@ -301,7 +332,7 @@ class Controller:
         if self.mem.schedule is not None:
             mode_info["phase"] = self.mem.schedule.phase.value
         info["/mode"] = mode_info
-        return jc, info
+        return jc
 
     # ---- balance policies ----------------------------------------------------------------
     def _damp(self, st: wire.State) -> JointCommand:
@@ -387,6 +418,24 @@ class Controller:
                                         "start": dz_start != 0.0}
         return dz_start
 
+    def _selector(self, plan: sched.PhasePlan, out: BalanceOutput, info: dict[str, dict]) -> None:
+        """Log the selector's decisions (``/selector``, one per tick) and act on its last rule: an
+        error outside the Table I box under the teacher sends the sequencer back to four legs."""
+        t = self.mem.t
+        if out.selector:
+            self._selector_note({"t": t, "pair": plan.pair, "event": "teacher", "why": out.selector})
+        if out.leave_two_leg:
+            why = f"selector: {out.leave_two_leg} under the teacher"
+            self._selector_note({"t": t, "pair": plan.pair, "event": "four_leg", "why": why})
+            self.request_four_leg(why)
+        if self._selector_pending:
+            info["/selector"] = {**self._selector_pending.pop(0), "t": t}
+
+    def _selector_note(self, rec: dict) -> None:
+        if len(self.selector_log) < 200:
+            self.selector_log.append(rec)
+        self._selector_pending.append(rec)
+
     def _finish_payload_window(self, ms: ModelState) -> None:
         mem = self.mem
         assert self.robot is not None
@@ -407,13 +456,7 @@ class Controller:
         ms = self.robot.update(est.p_base_world, est.quat_wxyz, est.v_base_world, est.w_base, st.q, st.dq)
         yaw = yaw_of(est.R_world_base)
         p_com = mem.payload.com_world(ms.p_com_world, yaw)
-        info["/estimate"] = {
-            "p": _arr(est.p_base_world),
-            "v": _arr(est.v_base_world),
-            "quat": _arr(est.quat_wxyz),
-            "w": _arr(est.w_base),
-            "contact": np.array(est.contact, dtype=bool),
-        }
+        info["/estimate"] = _Later(_estimate_record, est)
         if mem.mode == Mode.DAMP:
             return self._damp(st)
         tilt = math.acos(min(1.0, max(-1.0, float(est.R_world_base[2, 2]))))
@@ -448,13 +491,7 @@ class Controller:
             )
             mem.payload_window = True
 
-        info["/com_model"] = {
-            "p_com": _arr(p_com),
-            "p_com_model": _arr(ms.p_com_world),
-            "v_com": _arr(ms.v_com_world),
-            "mass_kg": mem.payload.mass_kg,
-            "offset_yaw_m": list(mem.payload.offset_yaw_m),
-        }
+        info["/com_model"] = _Later(_com_model_record, p_com, ms, mem.payload)
         if plan.mode == Mode.STAND:
             if s_new.phase == Phase.FAULT:
                 if mem.fallback is None:
@@ -487,7 +524,8 @@ class Controller:
         jc, out = self.teacher.tick(plan, ms, body, st.q, st.dq, held)
         if dz_start != 0.0:
             self.teacher.shift_height_reference(dz_start)
-        self._log_balance(info, plan, out)
+        _log_balance(info, plan, out)
+        self._selector(plan, out, info)
         if self.collector is not None:
             self.collector.after_tick(plan, out, info)
         if out.failed:
@@ -497,27 +535,69 @@ class Controller:
             self._switch(Mode.STAND, why)
         return jc
 
-    def _log_balance(self, info: dict[str, dict], plan: sched.PhasePlan, out: BalanceOutput) -> None:
-        ref = out.ref
-        info["/reference"] = {
-            "p_com_d": _arr(ref.p_com_world),
-            "v_com_d": _arr(ref.v_com_world),
-            "quat_d": _arr(rot_to_quat(ref.R_world_base)),
-            "pair": plan.pair or "",
-            "phase": plan.phase.value,
-            "support": [bool(x) for x in plan.support],
-            "load": _arr(plan.load),
-        }
-        info["/e"] = {"e": _arr(out.e)}
-        info["/du"] = {"du": _arr(out.delta_f), "source": out.source}
-        info["/u"] = {"f_world": _arr(out.f_world)}
-        qp = out.qp
-        info["/qp"] = {
-            "status": qp.status if qp is not None else out.source,
-            "ok": bool(qp.ok) if qp is not None else out.source == "nn",
-            "iterations": int(qp.iterations) if qp is not None else 0,
-            "solve_us": round(qp.solve_time_s * 1e6, 1) if qp is not None else 0.0,
-            "riccati": out.riccati_solved,
-            "failure": out.failure,
-        }
 
+class _Later:
+    """A log record built when it is taken (:meth:`Controller.take_log`), from values of its tick
+    (fresh objects of that tick, never changed after it)."""
+
+    __slots__ = ("args", "fn")
+
+    def __init__(self, fn, *args) -> None:  # type: ignore[no-untyped-def]
+        self.fn, self.args = fn, args
+
+    def build(self) -> dict:
+        return self.fn(*self.args)
+
+
+def _estimate_record(est: Estimate) -> dict:
+    return {
+        "p": _arr(est.p_base_world),
+        "v": _arr(est.v_base_world),
+        "quat": _arr(est.quat_wxyz),
+        "w": _arr(est.w_base),
+        "contact": np.array(est.contact, dtype=bool),
+    }
+
+
+def _com_model_record(p_com: np.ndarray, ms: ModelState, payload: PayloadEstimate) -> dict:
+    return {
+        "p_com": _arr(p_com),
+        "p_com_model": _arr(ms.p_com_world),
+        "v_com": _arr(ms.v_com_world),
+        "mass_kg": payload.mass_kg,
+        "offset_yaw_m": list(payload.offset_yaw_m),
+    }
+
+
+def _log_balance(info: dict[str, dict], plan: sched.PhasePlan, out: BalanceOutput) -> None:
+    """/reference, /e, /du, /u and /qp of a force-controlled tick (built when taken)."""
+    info["/reference"] = _Later(_reference_record, plan, out)
+    info["/e"] = _Later(lambda o: {"e": _arr(o.e)}, out)
+    info["/du"] = _Later(lambda o: {"du": _arr(o.delta_f), "source": o.source}, out)
+    info["/u"] = _Later(lambda o: {"f_world": _arr(o.f_world)}, out)
+    info["/qp"] = _Later(_qp_record, out)
+
+
+def _reference_record(plan: sched.PhasePlan, out: BalanceOutput) -> dict:
+    ref = out.ref
+    return {
+        "p_com_d": _arr(ref.p_com_world),
+        "v_com_d": _arr(ref.v_com_world),
+        "quat_d": _arr(rot_to_quat(ref.R_world_base)),
+        "pair": plan.pair or "",
+        "phase": plan.phase.value,
+        "support": [bool(x) for x in plan.support],
+        "load": _arr(plan.load),
+    }
+
+
+def _qp_record(out: BalanceOutput) -> dict:
+    qp = out.qp
+    return {
+        "status": qp.status if qp is not None else out.source,
+        "ok": bool(qp.ok) if qp is not None else out.source == "nn",
+        "iterations": int(qp.iterations) if qp is not None else 0,
+        "solve_us": round(qp.solve_time_s * 1e6, 1) if qp is not None else 0.0,
+        "riccati": out.riccati_solved,
+        "failure": out.failure,
+    }

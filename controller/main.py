@@ -170,11 +170,17 @@ def run_controller(opts: ControllerOptions) -> dict:
                     ctrl.request_four_leg(d.why)
                 elif d.rule == "damp":
                     ctrl.request_damp(d.why)
-            jc, info = ctrl.step(msg, footholds)
+            jc = ctrl.step_command(msg, footholds)
             if ctrl.mem.mode == Mode.DAMP and mode_before != Mode.DAMP and ctrl.mem.mode_log:
                 d = rules.fall(ctrl.t, ctrl.mem.mode_log[-1][2], mode_before.value)
                 if d is not None:
                     decisions.append(d)
+            seq += 1
+            cmd = wire.Command(seq=seq, ack=msg.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
+            cmd_payload = wire.encode_command(cmd)
+            link.send_command(cmd_payload)
+            t_sent = time.perf_counter()
+            # Everything below is bookkeeping and logs: after the command went out.
             for d in decisions:
                 rec = d.to_log()
                 if d.rule != "hold" and len(fault_log) < FAULT_LOG_MAX:
@@ -184,17 +190,13 @@ def run_controller(opts: ControllerOptions) -> dict:
             if footholds is not None and footholds != last_footholds and log is not None:
                 log.write("/footholds", msg.tick * TICK_UNIT_S, {"raw": footholds.decode()})
                 last_footholds = footholds
-            seq += 1
-            cmd = wire.Command(seq=seq, ack=msg.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
-            cmd_payload = wire.encode_command(cmd)
-            link.send_command(cmd_payload)
-            t_sent = time.perf_counter()
             lat_us = (t_sent - t_recv) * 1e6
             latencies_us.append(lat_us)
             if lat_us > 2000.0:
                 overruns += 1
             ticks += 1
             t = ctrl.t
+            info = ctrl.take_log()  # built now, after the command went out
             if log is not None:
                 log.write(
                     "/lowstate",
@@ -255,6 +257,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         "modes": ctrl.mode_history(),
         "fault_rules": rules.summary(),
         "fault_log": fault_log,
+        "selector": list(getattr(ctrl, "selector_log", [])),
         "peak_rss_mb": peak_rss_mb(),
     }
     if ctrl.collector is not None:
