@@ -1,0 +1,75 @@
+"""The selector's safety rule (paper Fig. 1): when a two-leg network may act, pure and small.
+
+In a two-leg phase the network of the supporting diagonal gives δu only while the error e is
+inside the Table I box (``go2.constants.SAFETY_BOX``) and inside the network's certified
+region, the Lyapunov ellipsoid {x : xᵀ P x ≤ 1} in the scaled coordinates x = e / e_scale of
+its certificate. A network whose certificate is infeasible (or absent) has no certified
+region: the box alone applies, and the controller says so when it loads it. Once the error
+leaves, the teacher (VBL-QP) takes over for the rest of that two-leg phase (no chattering
+between the two); if the error leaves the box under the teacher too, the caller goes back to
+four legs. Every decision carries a one-line reason for the log.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from go2.constants import E_P, E_R, E_V, E_W, N_E, SAFETY_BOX
+
+_PARTS = (("position", E_P, "m"), ("velocity", E_V, "m/s"), ("orientation", E_R, "rad"), ("body rate", E_W, "rad/s"))
+
+
+@dataclass(frozen=True)
+class CertifiedRegion:
+    """{e : (e / e_scale)ᵀ P (e / e_scale) ≤ 1}; P (12, 12) positive definite, e_scale (12,)."""
+
+    P: np.ndarray
+    e_scale: np.ndarray
+
+    @staticmethod
+    def from_certificate(cert: dict, e_scale: np.ndarray) -> CertifiedRegion | None:
+        """The region of a model file's certificate dict, or None if it certifies nothing
+        (infeasible, or no P / Q1 stored)."""
+        if not cert.get("feasible"):
+            return None
+        if cert.get("P") is not None:
+            P = np.asarray(cert["P"], dtype=float).reshape(N_E, N_E)
+        elif cert.get("Q1") is not None:
+            P = np.linalg.inv(np.asarray(cert["Q1"], dtype=float).reshape(N_E, N_E))
+        else:
+            return None
+        scale = np.asarray(cert.get("e_scale", e_scale), dtype=float).reshape(N_E)
+        return CertifiedRegion(P=0.5 * (P + P.T), e_scale=scale)
+
+    def level(self, e: np.ndarray) -> float:
+        """xᵀ P x at x = e / e_scale (≤ 1 inside)."""
+        x = np.asarray(e, dtype=float) / self.e_scale
+        return float(x @ self.P @ x)
+
+
+def outside_box(e: np.ndarray, box: np.ndarray = SAFETY_BOX) -> str:
+    """'' if |e_i| ≤ box_i for every component, else which part left the box and by how much."""
+    e = np.asarray(e, dtype=float)
+    for name, sl, unit in _PARTS:
+        over = np.abs(e[sl]) > box[sl]
+        if over.any():
+            i = int(np.argmax(np.abs(e[sl]) - box[sl]))
+            return f"{name} error {float(e[sl][i]):+.3f} {unit} outside the Table I box ±{float(box[sl][i]):g}"
+    return ""
+
+
+def network_may_act(e: np.ndarray, region: CertifiedRegion | None, box: np.ndarray = SAFETY_BOX) -> str:
+    """'' if the network may give δu at error e, else why not (box first, then the region)."""
+    why = outside_box(e, box)
+    if why:
+        return why
+    if region is not None:
+        lvl = region.level(e)
+        if lvl > 1.0:
+            return f"error outside the certified region (xᵀPx = {lvl:.3g} > 1)"
+    return ""
+
+
+__all__ = ["CertifiedRegion", "network_may_act", "outside_box"]
