@@ -125,6 +125,7 @@ class McapLog:
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self._pending: collections.deque[tuple[int, int, bytes]] | None = collections.deque() if deferred else None
+        self.max_backlog = 2000  # deferred messages (~0.5 MB, ~130 ticks of the controller's log)
         self._flush_every_ns = int(flush_every_s * 1e9)
         self._last_flush_ns: int | None = None
         self._closed = False
@@ -172,16 +173,20 @@ class McapLog:
         """Store deferred messages until ``stop()`` is true, none are left, or ``max_messages``
         were stored; returns how many were stored. A control loop calls this while it waits
         for its next input, with ``stop`` saying that the input is there: the log then never
-        delays a tick by more than one message (~10 µs; a chunk's compression, ~0.1 ms at the
-        default chunk size, when that message closes one)."""
+        delays a tick by more than a few messages (~10 µs each; a chunk's compression, ~0.1 ms
+        at the default chunk size, when one closes it). Memory stays bounded: beyond
+        ``max_backlog`` waiting messages the log catches up whatever ``stop()`` says (a loop
+        that never waits long enough pays then in latency, not in memory)."""
         q = self._pending
         if q is None:
             return 0
         n = 0
-        while q and (max_messages is None or n < max_messages) and not stop():
+        cap = self.max_backlog
+        while q and (max_messages is None or n < max_messages) and (len(q) > cap or not stop()):
             self._add(*q.popleft())
             n += 1
-            time.sleep(0)  # give the GIL away: the input's receive callback needs it to arrive
+            if n % 8 == 0:
+                time.sleep(0)  # give the GIL away: the input's receive callback needs it to arrive
         return n
 
     def flush(self) -> None:

@@ -332,3 +332,16 @@ def test_deferred_log_stores_in_pump_and_close_with_numpy_fields(tmp_path: Path)
     assert msgs[0][2] == {"a": [1.0, 2.5, None], "f32": [0.1], "b": [True, False]}
     assert [m["k"] for _, _, m in msgs[1:]] == list(range(9))
     assert msgs[1][2]["v"] == [2.0, 1.0, 0.0]
+
+
+def test_deferred_log_backlog_is_bounded(tmp_path: Path) -> None:
+    """A loop whose input is always already there still gets its log stored: beyond
+    max_backlog waiting messages the pump catches up whatever stop() says."""
+    log = McapLog(tmp_path / "b.mcap", deferred=True)
+    log.max_backlog = 5
+    for k in range(12):
+        log.write("/y", 0.002 * (k + 1), {"k": k})
+    assert log.pump(lambda: True) == 7 and log.pending == 5
+    assert log.pump(lambda: True) == 0
+    log.close()
+    assert [m["k"] for _, _, m in read_messages(tmp_path / "b.mcap")] == list(range(12))
