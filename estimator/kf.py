@@ -23,20 +23,27 @@ The filter estimates the **base** (trunk frame origin); the controller computes 
 CoM from this pose and the joint angles with its own model.
 
 ``filterpy.kalman.KalmanFilter`` holds x, P and the precomputed F, B, Q and runs ``predict`` and
-``update`` (Joseph form); H and the diagonal R are built once per contact set and cached.
-Measured on this project's shared 2-core machine (one BLAS thread): filterpy's update with four
-stance feet ≈ 36 µs against ≈ 24 µs for a hand-written one, the whole tick ≈ 80–120 µs: filterpy's
-overhead does not dominate, so it is kept.
+``update`` (Joseph form). Per tick (2 ms) the wrapper keeps its own work small: for each of the 16
+contact sets H, R, the indices that gather z and the swing-foot re-initialisation are
+precomputed (``_ContactSet``); F, B, Q stay set in the filter for the nominal period; filterpy's
+``inv`` hook calls LAPACK's gesv directly (:func:`_gesv_inverse`); inputs are validated with one
+finiteness check; small products use ``ndarray.dot``. The arithmetic is that of the plain
+formulation, operation for operation, so results are bit-identical to it.
+Measured on this project's shared 2-core machine on a recorded 30 881-tick balance run: alone
+(median per update, min of repeats) ≈ 98 µs against ≈ 175 µs for the plain version; inside the
+full controller replay (colder caches, mean) ≈ 140 µs against ≈ 220 µs, of which filterpy's update
+≈ 46 µs, its predict ≈ 16 µs and the two kinematics calls ≈ 18 µs.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+from scipy.linalg import lapack
 
 from estimator.config import EstimatorConfig, EstimatorError
 from go2.constants import CONTROL_DT, E_P, E_R, E_V, E_W, GRAVITY, N_E, N_LEGS, N_MOTORS
@@ -44,6 +51,11 @@ from go2.constants import CONTROL_DT, E_P, E_R, E_V, E_W, GRAVITY, N_E, N_LEGS, 
 N_X = 6 + 3 * N_LEGS  #: filter state size: p, v, four feet
 _G_WORLD = np.array([0.0, 0.0, -GRAVITY])
 _I3 = np.eye(3)
+_F64 = np.dtype(np.float64)
+#: The estimator's per-tick feet buffer (25,) holds R·p_foot_base (4 × 3), the base velocity each
+#: foot implies (4 × 3) and, at this index, a constant 0; measurement vectors and the swing-foot
+#: re-initialisation are gathered from it with precomputed indices (``_ContactSet``).
+_FEET_ZERO = 2 * 3 * N_LEGS
 
 
 class LegKinematics(Protocol):
@@ -71,19 +83,19 @@ def _default_kinematics() -> LegKinematics:
 
 def quat_to_rotation(quat_wxyz: np.ndarray) -> np.ndarray:
     """Rotation matrix R_world_base (3, 3) from a quaternion w, x, y, z (normalised here)."""
-    w, x, y, z = quat_wxyz
+    w, x, y, z = np.asarray(quat_wxyz, dtype=float).tolist()  # Python floats: cheaper arithmetic
     n2 = w * w + x * x + y * y + z * z
     if not n2 > 1e-12:
         norm = math.sqrt(max(n2, 0.0))
         raise EstimatorError(f"quat: norm {norm:.3g} is not allowed; use a unit quaternion")
     s = 2.0 / n2
-    return np.array(
+    return np.array(  # row by row (a flat list is quicker to convert than nested ones)
         [
-            [1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)],
-            [s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)],
-            [s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)],
+            1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y),
+            s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x),
+            s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y),
         ]
-    )
+    ).reshape(3, 3)
 
 
 def rotation_log(R: np.ndarray) -> np.ndarray:
@@ -117,7 +129,8 @@ def contact_hysteresis(
 
 def _hat(w: np.ndarray) -> np.ndarray:
     """Skew matrix [w]^ (3, 3): [w]^ p = w × p."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    wx, wy, wz = np.asarray(w, dtype=float).tolist()
+    return np.array([0.0, -wz, wy, wz, 0.0, -wx, -wy, wx, 0.0]).reshape(3, 3)
 
 
 def stance_base_velocity(
@@ -137,8 +150,26 @@ def stance_base_velocity(
     Returns:
         (3,) or (n, 3).
     """
-    v_foot_base = p_foot_base @ _hat(w_base).T + (J_foot_base @ dq_leg[..., None])[..., 0]
-    return -(v_foot_base @ R_world_base.T)
+    p_foot_base = np.asarray(p_foot_base, dtype=float)
+    out = np.empty(p_foot_base.shape)
+    _stance_base_velocity_into(
+        out, np.asarray(R_world_base, dtype=float), w_base, p_foot_base,
+        np.asarray(J_foot_base, dtype=float), np.asarray(dq_leg, dtype=float),
+    )
+    return out
+
+
+def _stance_base_velocity_into(
+    out: np.ndarray, R_world_base: np.ndarray, w_base: np.ndarray, p_foot_base: np.ndarray,
+    J_foot_base: np.ndarray, dq_leg: np.ndarray,
+) -> None:
+    """:func:`stance_base_velocity` of float64 arrays, written into ``out`` (C-contiguous float64,
+    the shape of ``p_foot_base``): the estimator's per-tick form, without a temporary result."""
+    # ndarray.dot rather than @: the same BLAS products with less call overhead.
+    v_foot_base = p_foot_base.dot(_hat(w_base).T)
+    v_foot_base += (J_foot_base @ dq_leg[..., None])[..., 0]
+    np.dot(v_foot_base, R_world_base.T, out=out)
+    np.negative(out, out=out)
 
 
 @dataclass(frozen=True)
@@ -198,10 +229,119 @@ class EstimatorState:
 
 
 def _shaped(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a float64 array of ``shape``; a one-line error naming ``name`` otherwise.
+
+    A float64 ndarray of the right shape (what the controller passes every tick) is returned as
+    it is, without conversion or copy.
+    """
+    if type(value) is np.ndarray and value.dtype == _F64 and value.shape == shape:
+        return value
     a = np.asarray(value, dtype=float)
     if a.shape != shape:
         raise EstimatorError(f"{name}: shape {a.shape} is not allowed; use {shape}")
     return a
+
+
+class _ContactSet(NamedTuple):
+    """Everything about one set of stance feet that does not change from tick to tick.
+
+    Measurement update (None when no foot is in stance):
+
+    - H: measurement matrix (n_z, 18); R: its diagonal covariance (n_z, n_z).
+    - z_index: (n_z, 1) indices into the per-tick feet buffer (see ``_FEET_ZERO``) that gather
+      the measurement vector z in the row order of H.
+
+    Swing-foot re-initialisation, x ← M x + b, P ← M P Mᵀ + D, with M the selection that
+    replaces each swing foot's rows by the base position's (None when every foot is in stance):
+
+    - reinit_rows: M as row indices into x, (18, 1).
+    - reinit_index: M P Mᵀ as flat indices into P, (18, 18).
+    - reinit_noise: D, the foot measurement noise on the swing feet's diagonal, (18, 18).
+    - reinit_offset: b as indices into the per-tick feet buffer, (18, 1): a swing foot's rows
+      gather its R·p_foot_base, every other row the buffer's constant zero.
+
+    Attributes:
+        contact: the contact flags (4,) bool, read-only (hand out copies).
+    """
+
+    contact: np.ndarray
+    H: np.ndarray | None
+    R: np.ndarray | None
+    z_index: np.ndarray | None
+    reinit_rows: np.ndarray | None
+    reinit_index: np.ndarray | None
+    reinit_noise: np.ndarray | None
+    reinit_offset: np.ndarray | None
+
+
+def _contact_set(mask: int, cfg: EstimatorConfig) -> _ContactSet:
+    """The :class:`_ContactSet` of the feet whose bits are set in ``mask`` (bit i = foot i).
+
+    H's rows: the stance feet's positions (3 each, foot order), then, with
+    ``cfg.use_velocity_meas``, the base velocity each stance foot implies (3 each).
+    """
+    contact = _read_only(np.array([bool(mask >> i & 1) for i in range(N_LEGS)]))
+    stance = np.flatnonzero(contact)
+    swing = np.flatnonzero(~contact)
+    H = R = z_index = None
+    if stance.size:
+        m = stance.size
+        use_vel = cfg.use_velocity_meas
+        n_z = 3 * m * (2 if use_vel else 1)
+        H = np.zeros((n_z, N_X))
+        r_diag = np.full(n_z, cfg.foot_meas_noise**2)
+        z_index = np.empty((n_z, 1), dtype=np.intp)
+        for k, i in enumerate(stance):
+            rows = slice(3 * k, 3 * k + 3)
+            H[rows, 0:3] = -_I3
+            H[rows, 6 + 3 * i : 9 + 3 * i] = _I3
+            z_index[rows, 0] = range(3 * i, 3 * i + 3)
+            if use_vel:
+                rows = slice(3 * (m + k), 3 * (m + k) + 3)
+                H[rows, 3:6] = _I3
+                r_diag[rows] = cfg.vel_meas_noise**2
+                z_index[rows, 0] = range(3 * (N_LEGS + i), 3 * (N_LEGS + i) + 3)
+        R = np.diag(r_diag)
+    reinit_rows = reinit_index = reinit_noise = reinit_offset = None
+    if swing.size:
+        sel = np.arange(N_X)
+        offset = np.full(N_X, _FEET_ZERO)
+        noise_diag = np.zeros(N_X)
+        for i in swing:
+            rows = slice(6 + 3 * i, 9 + 3 * i)
+            sel[rows] = range(3)
+            offset[rows] = range(3 * i, 3 * i + 3)
+            noise_diag[rows] = cfg.foot_meas_noise**2
+        reinit_rows = sel.reshape(N_X, 1)
+        reinit_index = sel[:, None] * N_X + sel[None, :]
+        reinit_noise = np.diag(noise_diag)
+        reinit_offset = offset.reshape(N_X, 1)
+    return _ContactSet(contact, H, R, z_index, reinit_rows, reinit_index, reinit_noise, reinit_offset)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """``a``, marked read-only (constants shared between ticks)."""
+    a.flags.writeable = False
+    return a
+
+
+#: Identities for every possible n_z (gesv copies its right-hand side: overwrite_b=0).
+_EYE = {n: _read_only(np.eye(n)) for n in range(3, 6 * N_LEGS + 1, 3)}
+
+
+def _gesv_inverse(S: np.ndarray) -> np.ndarray:
+    """S⁻¹ for filterpy's ``KalmanFilter.inv`` hook (the innovation covariance, n_z × n_z).
+
+    The algorithm of ``numpy.linalg.inv``, LAPACK's gesv (LU with partial pivoting) solving
+    S X = I, called directly: for the 12 × 12 or 24 × 24 S of this filter numpy's Python wrapper
+    (≈ 5 µs) costs more than the solve. Same values as numpy's (bit for bit on this project's
+    numpy/scipy wheels, checked over recorded runs), returned in Fortran order. Raises
+    ``numpy.linalg.LinAlgError`` for a singular S, as numpy does.
+    """
+    _, _, S_inv, info = lapack.dgesv(S, _EYE[S.shape[0]])
+    if info != 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return S_inv
 
 
 def _transition(dt: float, cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -236,16 +376,21 @@ class LegKalmanEstimator:
         self.cfg = cfg
         self.dt = float(dt)
         self.kin: LegKinematics = kinematics if kinematics is not None else _default_kinematics()
+        # F, B, Q of the nominal period live in the filter; predict() uses them unless told otherwise.
         self._kf = KalmanFilter(dim_x=N_X, dim_z=3, dim_u=3)
-        self._F, self._B, self._Q = _transition(self.dt, cfg)
-        self._kf.F, self._kf.B, self._kf.Q = self._F, self._B, self._Q
-        self._r_pos = cfg.foot_meas_noise**2
-        self._r_vel = cfg.vel_meas_noise**2
-        self._contact = np.zeros(N_LEGS, dtype=bool)
+        self._kf.F, self._kf.B, self._kf.Q = _transition(self.dt, cfg)
+        self._kf.inv = _gesv_inverse
+        self._contact_sets = tuple(_contact_set(mask, cfg) for mask in range(1 << N_LEGS))
+        self._contact_mask = 0  # contact flags as bits: bit i = foot i in stance
         self._t: float | None = None
         self._w_filt: np.ndarray | None = None
         self._initialized = False
-        self._h_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # Per-tick work buffers (contents are never handed out).
+        self._inputs = np.empty(2 * N_MOTORS + 4 + 3 + 3 + N_LEGS)  # everything update() checks
+        self._inputs_finite = np.empty(self._inputs.shape, dtype=bool)
+        # The feet buffer (see _FEET_ZERO) and a view of its first 24 values as (2, 4, 3).
+        self._feet_flat = np.zeros(_FEET_ZERO + 1)
+        self._feet_meas = self._feet_flat[:_FEET_ZERO].reshape(2, N_LEGS, 3)
 
     # ----------------------------------------------------------------------------------------
     def reset(self, q: np.ndarray, quat: np.ndarray, p_base_world_init: np.ndarray | None = None) -> None:
@@ -274,21 +419,22 @@ class LegKalmanEstimator:
         P[3:6, 3:6] = self.cfg.initial_vel_std**2 * _I3
         self._kf.x = x.reshape(N_X, 1)
         self._kf.P = P
-        for i in range(N_LEGS):
-            self._reinit_foot(i, p_feet_rel[i])
-        self._contact = np.zeros(N_LEGS, dtype=bool)
+        self._feet_meas[0] = p_feet_rel
+        self._reinit_swing_feet(self._contact_sets[0])
+        self._contact_mask = 0
         self._t = None
         self._w_filt = None
         self._initialized = True
 
-    def _reinit_foot(self, i: int, p_foot_rel_world: np.ndarray) -> None:
-        """Foot i's state ← p_base + offset, covariance that of p_base plus measurement noise."""
-        x, P = self._kf.x, self._kf.P
-        s = slice(6 + 3 * i, 9 + 3 * i)
-        x[s, 0] = x[0:3, 0] + p_foot_rel_world
-        P[s, :] = P[0:3, :]
-        P[:, s] = P[:, 0:3]
-        P[s, s] = P[0:3, 0:3] + self._r_pos * _I3
+    def _reinit_swing_feet(self, cs: _ContactSet) -> None:
+        """Each swing foot's state ← p_base + R·p_foot_base, its covariance that of p_base plus
+        the foot measurement noise (and its cross-covariances those of p_base).
+
+        R·p_foot_base is read from the feet buffer (``self._feet_meas[0]``), which must be current.
+        """
+        kf = self._kf
+        kf.x = kf.x.take(cs.reinit_rows) + self._feet_flat.take(cs.reinit_offset)
+        kf.P = kf.P.take(cs.reinit_index) + cs.reinit_noise
 
     # ----------------------------------------------------------------------------------------
     @property
@@ -300,7 +446,7 @@ class LegKalmanEstimator:
             t=self._t,
             x=self._kf.x[:, 0].copy(),
             P=self._kf.P.copy(),
-            contact=self._contact.copy(),
+            contact=self._contact_sets[self._contact_mask].contact.copy(),
             w_filt=None if self._w_filt is None else self._w_filt.copy(),
         )
 
@@ -313,7 +459,7 @@ class LegKalmanEstimator:
             raise EstimatorError(f"state.contact: shape {contact.shape} is not allowed; use ({N_LEGS},)")
         self._kf.x = x.reshape(N_X, 1).copy()
         self._kf.P = P.copy()
-        self._contact = contact.copy()
+        self._contact_mask = sum(1 << i for i in range(N_LEGS) if contact[i])
         self._t = None if s.t is None else float(s.t)
         self._w_filt = None if s.w_filt is None else _shaped("state.w_filt", s.w_filt, (3,)).copy()
         self._initialized = True
@@ -350,59 +496,70 @@ class LegKalmanEstimator:
         gyro = _shaped("gyro", gyro, (3,))
         acc = _shaped("acc", acc, (3,))
         foot_force = _shaped("foot_force", foot_force, (N_LEGS,))
-        if not np.isfinite(np.concatenate((q, dq, quat, gyro, acc, foot_force))).all():
+        # One finiteness check over all inputs, gathered into a preallocated buffer.
+        np.concatenate((q, dq, quat, gyro, acc, foot_force), out=self._inputs)
+        np.isfinite(self._inputs, out=self._inputs_finite)
+        if np.count_nonzero(self._inputs_finite) != self._inputs.size:
             raise EstimatorError("update: a non-finite input is not allowed; every value must be finite")
 
+        t = float(t)
         if self._t is None:
             dt = self.dt
         else:
-            dt = float(t) - self._t
+            dt = t - self._t
             if not 0.0 < dt <= self.cfg.max_dt:
                 raise EstimatorError(
                     f"t: step {dt!r} s from {self._t!r} is not allowed; use 0 < step <= {self.cfg.max_dt}"
                 )
-        self._t = float(t)
+        self._t = t
 
         R = quat_to_rotation(quat)
-        quat_unit = quat / math.sqrt(float(quat @ quat))
+        quat_unit = quat / math.sqrt(quat.dot(quat))
         w_base = self._filter_gyro(gyro, dt)
 
-        # Predict with the world acceleration as input.
+        # Predict with the world acceleration as input (F, B, Q set in the filter for dt = self.dt).
         kf = self._kf
+        u = (R.dot(acc) + _G_WORLD).reshape(3, 1)
         if abs(dt - self.dt) > 1e-9:
             F, B, Q = _transition(dt, self.cfg)
+            kf.predict(u=u, B=B, F=F, Q=Q)
         else:
-            F, B, Q = self._F, self._B, self._Q
-        a_world = R @ acc + _G_WORLD
-        kf.predict(u=a_world.reshape(3, 1), B=B, F=F, Q=Q)
+            kf.predict(u=u)
 
         # Contacts and kinematics.
-        contact = contact_hysteresis(self._contact, foot_force, self.cfg.contact_on_n, self.cfg.contact_off_n)
-        self._contact = contact
+        cs = self._contact_sets[self._update_contact(foot_force)]
         p_feet_base = self.kin.feet_positions_base(q)
-        p_feet_rel = p_feet_base @ R.T  # (4, 3) R·p_foot_base
-        stance = np.flatnonzero(contact)
+        np.dot(p_feet_base, R.T, out=self._feet_meas[0])  # R·p_foot_base (4, 3)
+        if cs.H is not None:
+            self._correct(cs, p_feet_base, q, dq, R, w_base)
+        if cs.reinit_rows is not None:
+            self._reinit_swing_feet(cs)
 
-        if stance.size:
-            self._correct(contact, stance, p_feet_rel, p_feet_base, dq, R, w_base, q)
-
-        for i in np.flatnonzero(~contact):
-            self._reinit_foot(int(i), p_feet_rel[i])
-
-        x = kf.x[:, 0]
-        p_feet_world = x[6:].reshape(N_LEGS, 3).copy()
+        x = kf.x[:, 0].copy()  # one fresh array; the Estimate's vectors are views of it
         return Estimate(
-            t=float(t),
-            p_base_world=x[0:3].copy(),
-            v_base_world=x[3:6].copy(),
+            t=t,
+            p_base_world=x[0:3],
+            v_base_world=x[3:6],
             R_world_base=R,
             quat_wxyz=quat_unit,
-            w_base=w_base.copy(),
-            contact=contact.copy(),
-            p_feet_world=p_feet_world,
+            w_base=w_base,
+            contact=cs.contact.copy(),
+            p_feet_world=x[6:].reshape(N_LEGS, 3),
         )
 
+    def _update_contact(self, foot_force: np.ndarray) -> int:
+        """Advance the contact hysteresis (as :func:`contact_hysteresis`); the new flags as bits."""
+        on, off = self.cfg.contact_on_n, self.cfg.contact_off_n
+        prev = self._contact_mask
+        mask = 0
+        for i, f in enumerate(foot_force.tolist()):
+            if (f >= off) if prev >> i & 1 else (f > on):
+                mask |= 1 << i
+        self._contact_mask = mask
+        return mask
+
     def _filter_gyro(self, gyro: np.ndarray, dt: float) -> np.ndarray:
+        """The body angular velocity to use (a fresh array): gyro, low-passed if configured."""
         fc = self.cfg.gyro_lpf_hz
         if fc <= 0.0:
             return gyro.copy()
@@ -413,49 +570,27 @@ class LegKalmanEstimator:
             self._w_filt = self._w_filt + alpha * (gyro - self._w_filt)
         return self._w_filt.copy()
 
-    def _measurement_model(self, contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """H (n_z, 18) and the measurement covariance R (n_z, n_z) of a contact set (cached: 15 sets)."""
-        key = int(contact @ (1 << np.arange(N_LEGS)))
-        cached = self._h_cache.get(key)
-        if cached is not None:
-            return cached
-        stance = np.flatnonzero(contact)
-        m = stance.size
-        use_vel = self.cfg.use_velocity_meas
-        n_z = 3 * m * (2 if use_vel else 1)
-        H = np.zeros((n_z, N_X))
-        r_diag = np.full(n_z, self._r_pos)
-        for k, i in enumerate(stance):
-            H[3 * k : 3 * k + 3, 0:3] = -_I3
-            H[3 * k : 3 * k + 3, 6 + 3 * i : 9 + 3 * i] = _I3
-            if use_vel:
-                H[3 * (m + k) : 3 * (m + k) + 3, 3:6] = _I3
-                r_diag[3 * (m + k) : 3 * (m + k) + 3] = self._r_vel
-        cached = (H, np.diag(r_diag))
-        self._h_cache[key] = cached
-        return cached
-
     def _correct(
         self,
-        contact: np.ndarray,
-        stance: np.ndarray,
-        p_feet_rel: np.ndarray,
+        cs: _ContactSet,
         p_feet_base: np.ndarray,
+        q: np.ndarray,
         dq: np.ndarray,
         R: np.ndarray,
         w_base: np.ndarray,
-        q: np.ndarray,
     ) -> None:
-        """Measurement update with the stance feet's positions (and velocities)."""
-        kf = self._kf
-        H, R_meas = self._measurement_model(contact)
+        """Measurement update with the stance feet's positions (and velocities).
+
+        ``self._feet_meas[0]`` already holds R·p_foot_base of all four feet; the velocities go
+        into ``self._feet_meas[1]`` and z is gathered from the feet buffer with ``cs.z_index``.
+        """
         if self.cfg.use_velocity_meas:
             J = self.kin.feet_jacobians_base(q)  # (4, 3, 3)
-            v_meas = stance_base_velocity(R, w_base, p_feet_base, J, dq.reshape(N_LEGS, 3))
-            z = np.concatenate((p_feet_rel[stance].ravel(), v_meas[stance].ravel()))
-        else:
-            z = p_feet_rel[stance].ravel()
+            _stance_base_velocity_into(self._feet_meas[1], R, w_base, p_feet_base, J, dq.reshape(N_LEGS, 3))
+        z = self._feet_flat.take(cs.z_index)  # (n_z, 1), a fresh array
+        kf = self._kf
+        kf.R = cs.R  # set, not passed: update() then skips its scalar-R test
         try:
-            kf.update(z.reshape(-1, 1), R=R_meas, H=H)
+            kf.update(z, H=cs.H)
         except np.linalg.LinAlgError:
             raise EstimatorError("update: innovation covariance is singular; check noise config") from None

@@ -312,6 +312,182 @@ def test_stance_velocity_relation_matches_truth():
             np.testing.assert_allclose(v, truth.v[k], atol=1e-12)
 
 
+# ---------------------------------------------------------------------------------------------
+# The per-tick fast path against the plain formulation of the same filter.
+
+
+class ReferenceFilter:
+    """The filter written plainly (fresh H and R each tick, filterpy's defaults, one foot at a time),
+    as ``LegKalmanEstimator`` was before its per-tick work was precomputed."""
+
+    def __init__(self, cfg: EstimatorConfig, kin, dt: float = DT):
+        from filterpy.kalman import KalmanFilter
+
+        from estimator.kf import _transition
+
+        self.cfg, self.kin, self.dt = cfg, kin, dt
+        self.kf = KalmanFilter(dim_x=18, dim_z=3, dim_u=3)
+        self.F, self.B, self.Q = _transition(dt, cfg)
+        self.contact = np.zeros(4, dtype=bool)
+        self.t = None
+
+    def reinit(self, i, p_rel):
+        x, P = self.kf.x, self.kf.P
+        s = slice(6 + 3 * i, 9 + 3 * i)
+        x[s, 0] = x[0:3, 0] + p_rel
+        P[s, :] = P[0:3, :]
+        P[:, s] = P[:, 0:3]
+        P[s, s] = P[0:3, 0:3] + self.cfg.foot_meas_noise**2 * np.eye(3)
+
+    def reset(self, q, quat, p0):
+        R = quat_to_rotation(quat)
+        p_rel = self.kin.feet_positions_base(q) @ R.T
+        x = np.zeros(18)
+        x[0:3] = p0
+        x[6:] = (p0 + p_rel).ravel()
+        P = np.zeros((18, 18))
+        P[0:3, 0:3] = self.cfg.initial_pos_std**2 * np.eye(3)
+        P[3:6, 3:6] = self.cfg.initial_vel_std**2 * np.eye(3)
+        self.kf.x, self.kf.P = x.reshape(18, 1), P
+        for i in range(4):
+            self.reinit(i, p_rel[i])
+
+    def update(self, t, q, dq, quat, gyro, acc, foot_force):
+        self.t = t
+        R = quat_to_rotation(quat)
+        self.kf.predict(u=(R @ acc + G_WORLD).reshape(3, 1), B=self.B, F=self.F, Q=self.Q)
+        self.contact = contact_hysteresis(self.contact, foot_force, self.cfg.contact_on_n,
+                                          self.cfg.contact_off_n)
+        p_base = self.kin.feet_positions_base(q)
+        p_rel = p_base @ R.T
+        stance = np.flatnonzero(self.contact)
+        m = stance.size
+        if m:
+            H = np.zeros((6 * m, 18))
+            r = np.full(6 * m, self.cfg.foot_meas_noise**2)
+            for k, i in enumerate(stance):
+                H[3 * k : 3 * k + 3, 0:3] = -np.eye(3)
+                H[3 * k : 3 * k + 3, 6 + 3 * i : 9 + 3 * i] = np.eye(3)
+                H[3 * (m + k) : 3 * (m + k) + 3, 3:6] = np.eye(3)
+                r[3 * (m + k) : 3 * (m + k) + 3] = self.cfg.vel_meas_noise**2
+            v = stance_base_velocity(R, gyro, p_base, self.kin.feet_jacobians_base(q), dq.reshape(4, 3))
+            z = np.concatenate((p_rel[stance].ravel(), v[stance].ravel()))
+            self.kf.update(z.reshape(-1, 1), R=np.diag(r), H=H)
+        for i in np.flatnonzero(~self.contact):
+            self.reinit(int(i), p_rel[i])
+        return self.kf.x[:, 0].copy()
+
+
+def _stepping_force(t: float) -> np.ndarray:
+    """Every contact set the filter meets in practice: all four, diagonal pairs, three, none."""
+    phase = int(t / 0.05) % 6
+    return [np.full(4, 60.0), np.array([60.0, 0.0, 0.0, 60.0]), np.array([0.0, 60.0, 60.0, 0.0]),
+            np.array([60.0, 60.0, 0.0, 60.0]), np.zeros(4), np.array([15.0, 60.0, 60.0, 5.0])][phase]
+
+
+def test_fast_path_matches_plain_formulation():
+    truth = synthetic_run(1.2, seed=10, force=_stepping_force)
+    est = LegKalmanEstimator(EstimatorConfig(), DT, kinematics=IdentityKinematics())
+    ref = ReferenceFilter(EstimatorConfig(), IdentityKinematics())
+    m0 = truth.meas[0]
+    est.reset(m0["q"], m0["quat"], truth.p[0])
+    ref.reset(m0["q"], m0["quat"], truth.p[0])
+    seen = set()
+    for m in truth.meas:
+        e = est.update(**m)
+        x_ref = ref.update(**m)
+        seen.add(tuple(e.contact))
+        np.testing.assert_array_equal(e.contact, ref.contact)
+        np.testing.assert_allclose(e.p_base_world, x_ref[0:3], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(e.v_base_world, x_ref[3:6], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(e.p_feet_world, x_ref[6:].reshape(4, 3), rtol=1e-12, atol=1e-15)
+    assert len(seen) >= 5
+    np.testing.assert_allclose(est.state.P, ref.kf.P, rtol=1e-10, atol=1e-18)
+
+
+def test_swing_feet_reinitialised_from_base_rows():
+    truth = synthetic_run(0.3, seed=11, force=lambda t: np.array([0.0, 60.0, 60.0, 0.0]))
+    est, ests = run_filter(truth)
+    s = est.state
+    e, q = ests[-1], truth.meas[-1]["q"]
+    r = EstimatorConfig().foot_meas_noise ** 2
+    swing_rows = np.r_[6:9, 15:18]
+    other = np.setdiff1d(np.arange(18), swing_rows)
+    for i in (0, 3):
+        rows = slice(6 + 3 * i, 9 + 3 * i)
+        np.testing.assert_allclose(s.x[rows], s.x[0:3] + e.R_world_base @ q[3 * i : 3 * i + 3], atol=1e-15)
+        np.testing.assert_array_equal(s.P[rows][:, other], s.P[0:3][:, other])
+        np.testing.assert_array_equal(s.P[:, rows][other], s.P[:, 0:3][other])
+        np.testing.assert_array_equal(s.P[rows, rows], s.P[0:3, 0:3] + r * np.eye(3))
+    np.testing.assert_array_equal(s.P[6:9, 15:18], s.P[0:3, 0:3])
+
+
+def test_reset_after_running_uses_its_own_kinematics():
+    truth = synthetic_run(0.1, seed=12)
+    est, _ = run_filter(truth)
+    q2 = truth.meas[0]["q"] + 0.01
+    quat2 = np.array([0.99, 0.05, -0.03, 0.1])
+    p0 = np.array([0.5, -0.2, 0.3])
+    est.reset(q2, quat2, p0)
+    x = est.state.x
+    np.testing.assert_allclose(x[6:].reshape(4, 3), p0 + q2.reshape(4, 3) @ quat_to_rotation(quat2).T,
+                               atol=1e-15)
+    assert not est.state.contact.any()
+
+
+def test_estimates_are_independent_of_the_filter():
+    truth = synthetic_run(0.05, seed=13)
+    est = LegKalmanEstimator(EstimatorConfig(), DT, kinematics=IdentityKinematics())
+    e1 = est.update(**truth.meas[0])
+    kept = {f: np.array(getattr(e1, f)) for f in ("p_base_world", "v_base_world", "R_world_base",
+                                                 "quat_wxyz", "w_base", "contact", "p_feet_world")}
+    e2 = est.update(**truth.meas[1])
+    for f, v in kept.items():
+        np.testing.assert_array_equal(getattr(e1, f), v)  # later ticks leave earlier estimates alone
+    before = est.state
+    for f in kept:
+        getattr(e2, f)[...] = 0  # writable, and writing them does not touch the filter
+    after = est.state
+    np.testing.assert_array_equal(before.x, after.x)
+    np.testing.assert_array_equal(before.P, after.P)
+    np.testing.assert_array_equal(before.contact, after.contact)
+
+
+def test_inputs_of_other_types_and_bad_shapes():
+    truth = synthetic_run(0.01, seed=14)
+    m = truth.meas
+    a = LegKalmanEstimator(EstimatorConfig(), DT, kinematics=IdentityKinematics())
+    b = LegKalmanEstimator(EstimatorConfig(), DT, kinematics=IdentityKinematics())
+    for k in (0, 1):
+        ea = a.update(**m[k])
+        eb = b.update(**{name: (v.tolist() if isinstance(v, np.ndarray) else v) for name, v in m[k].items()})
+        np.testing.assert_array_equal(ea.p_base_world, eb.p_base_world)
+        np.testing.assert_array_equal(ea.v_base_world, eb.v_base_world)
+    good = {**m[2], "foot_force": np.array([60, 60, 60, 60])}  # ints are fine
+    a.update(**good)
+    shapes = {"q": 12, "dq": 12, "quat": 4, "gyro": 3, "acc": 3, "foot_force": 4}
+    for name, n in shapes.items():
+        with pytest.raises(EstimatorError, match=f"^{name}: shape \\({n + 1},\\) is not allowed"):
+            a.update(**{**m[3], name: np.zeros(n + 1)})
+    for name in shapes:
+        bad = np.array(m[3][name], dtype=float)
+        bad[-1] = np.inf
+        with pytest.raises(EstimatorError, match="non-finite"):
+            a.update(**{**m[3], name: bad})
+
+
+def test_gesv_inverse_is_numpys_inverse():
+    from estimator.kf import _gesv_inverse
+
+    rng = np.random.default_rng(15)
+    for n in (6, 12, 24):
+        A = rng.standard_normal((n, n))
+        S = A @ A.T + n * np.eye(n)
+        np.testing.assert_allclose(_gesv_inverse(S), np.linalg.inv(S), rtol=1e-13, atol=1e-16)
+    with pytest.raises(np.linalg.LinAlgError):
+        _gesv_inverse(np.zeros((12, 12)))
+
+
 def test_update_time():
     truth = synthetic_run(0.2, seed=9)
     est, _ = run_filter(truth)
