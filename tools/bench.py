@@ -29,11 +29,11 @@ class BenchConfig:
 
     @property
     def stack_hold_s(self) -> float:
-        return 2.0 if self.quick else 10.0
+        return 1.0 if self.quick else 10.0
 
     @property
     def realtime_s(self) -> float:
-        return 3.0 if self.quick else 60.0
+        return 2.0 if self.quick else 60.0
 
     @property
     def rtt_n(self) -> int:
@@ -42,6 +42,23 @@ class BenchConfig:
     @property
     def step_n(self) -> int:
         return 300 if self.quick else 2000
+
+    @property
+    def collect_s(self) -> float:
+        return 4.0 if self.quick else 20.0
+
+    @property
+    def pretrain_epochs(self) -> int:
+        return 10 if self.quick else 30
+
+    @property
+    def admm_iters(self) -> int:
+        return 1 if self.quick else 2
+
+    @property
+    def certify_scales(self) -> tuple[float, ...]:
+        """v-bar scales of the certificate search (quick: the first only, one SDP search)."""
+        return (0.0055,) if self.quick else (0.0055, 0.0028, 0.0014)
 
 
 def _pct(x: np.ndarray, q: float) -> float:
@@ -323,8 +340,9 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
     ds = load_dataset([log], "rflh")
     n = min(2000, len(ds.x_train))
     x, y = ds.x_train[:n], ds.y_train[:n]
-    w, _hist = pretrain(x, y, PretrainConfig(epochs=30, patience=10))
-    acfg = AdmmConfig(epochs=10, max_iter=2, min_iter=2, vbar_scale=0.125, final_certificate=False)
+    w, _hist = pretrain(x, y, PretrainConfig(epochs=cfg.pretrain_epochs, patience=10))
+    k = cfg.admm_iters
+    acfg = AdmmConfig(epochs=10, max_iter=k, min_iter=k, vbar_scale=0.125, final_certificate=False)
     res = admm_train(
         ds.nominal.A_d, ds.nominal.B_d, x, y, ds.x_val, ds.y_val, w, acfg, e_scale=ds.e_scale, du_scale=ds.du_scale
     )
@@ -348,16 +366,18 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
         A_d, B_d = ds.nominal.A_d, ds.nominal.B_d
         what = "the bench's own 2-iteration network"
     t0 = time.perf_counter()
-    cert = solve_certificate(A_d, B_d, pol, scales=(0.0055, 0.0028, 0.0014), n_verify=1000)
+    cert = solve_certificate(A_d, B_d, pol, scales=cfg.certify_scales, n_verify=300 if cfg.quick else 1000)
     certify_s = time.perf_counter() - t0
     return {
         "phase2_macro_iter_s": float(np.median(per_iter)) if per_iter else float("nan"),
         "certify_s": certify_s,
         "_trainer": {
-            "how": f"{n} samples of a teacher collect log, 10 Adam epochs per macro-iteration, 2 macro-iterations "
+            "how": f"{n} samples of a teacher collect log, {cfg.pretrain_epochs} pre-training epochs, 10 Adam epochs "
+            f"per macro-iteration, {k} macro-iteration(s) "
             f"(median of their seconds, Adam + (Q, L) SDP; SDP steps: {sdp}; the initial (Q, L) step, not counted, "
             f"{res.init.get('seconds', float('nan')):.1f} s); certify = solve_certificate of {what} over v-bar "
-            f"scales 0.0055/0.0028/0.0014 incl. verification; feasible: {cert.feasible} ({cert.reason or cert.status})",
+            f"scales {'/'.join(f'{v:g}' for v in cfg.certify_scales)} incl. verification; feasible: {cert.feasible} "
+            f"({cert.reason or cert.status})",
             "target": "<= 5 s (paper: ~20 s in MATLAB)",
         },
     }
@@ -374,7 +394,7 @@ def run_bench(cfg: BenchConfig, echo: Callable[[str], None] | None = None) -> di
             ("transports", lambda: bench_rtt(cfg)),
             ("stack", lambda: bench_stack(cfg, available_policies(), tmp)),
             ("realtime", lambda: bench_realtime(cfg, available_policies()[-1], tmp)),
-            ("collect", lambda: {"_collect_log": str(_collect(tmp, 4.0 if cfg.quick else 20.0))}),
+            ("collect", lambda: {"_collect_log": str(_collect(tmp, cfg.collect_s))}),
             ("steps", lambda: bench_steps(cfg, Path(res["_collect_log"]))),
             ("trainer", lambda: bench_trainer(cfg, Path(res["_collect_log"]))),
         ]

@@ -40,7 +40,9 @@ ClockOpt = Annotated[
     str,
     typer.Option(
         "--clock",
-        help="lockstep: sim waits for each command (deterministic); realtime: sim runs at 1x wall time.",
+        help="lockstep: sim waits for each command (deterministic); realtime: sim runs at 1x wall time, "
+        "each state sent at its own time and the command answering it applied at the next 2 ms tick, "
+        "as on the robot (a later one counts as a deadline miss).",
     ),
 ]
 TransportOpt = Annotated[
@@ -480,7 +482,14 @@ def report(
 
 @app.command()
 def bench(
-    quick: Annotated[bool, typer.Option("--quick", help="Short version (under a minute) for CI.")] = False,
+    quick: Annotated[
+        bool,
+        typer.Option(
+            "--quick",
+            help="Short version for CI: every key from smaller runs (1 s lockstep holds, a 2 s realtime hold, "
+            "1 ADMM macro-iteration, one certificate scale); the figures are indicative only.",
+        ),
+    ] = False,
     json_: JsonOpt = False,
 ) -> None:
     """Performance figures and ratios, measured side by side in one run (see README, Performance)."""
