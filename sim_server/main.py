@@ -30,6 +30,11 @@ from sim_server.sim import Go2Sim
 
 FIRST_STATE_REPEAT_S = 0.1
 FOOTHOLDS_PERIOD_S = 0.1
+#: [s] realtime: the simulator sleeps this long after sending a state before it starts the next
+#: physics step, so the controller's receive thread and main thread wake on a free core (on two
+#: cores the physics otherwise competed with that wake-up: deadline misses 0.075 -> 0.034 on a
+#: 10 s vbl hold). The step still has ~1.5 ms before the next tick.
+REALTIME_YIELD_S = 2e-4
 
 
 @dataclass(frozen=True)
@@ -242,4 +247,5 @@ def _realtime_loop(sim, link, rx, publish, state, duration, stop) -> wire.State:
             sim.apply_command(newest)
         sim.count_deadline(state.seq)
         state = nxt
+        time.sleep(REALTIME_YIELD_S)
     return state
