@@ -29,11 +29,11 @@ class BenchConfig:
 
     @property
     def stack_hold_s(self) -> float:
-        return 1.0 if self.quick else 10.0
+        return 0.5 if self.quick else 10.0
 
     @property
     def realtime_s(self) -> float:
-        return 2.0 if self.quick else 60.0
+        return 1.0 if self.quick else 60.0
 
     @property
     def rtt_n(self) -> int:
@@ -45,11 +45,11 @@ class BenchConfig:
 
     @property
     def collect_s(self) -> float:
-        return 4.0 if self.quick else 20.0
+        return 2.0 if self.quick else 20.0
 
     @property
     def pretrain_epochs(self) -> int:
-        return 10 if self.quick else 30
+        return 5 if self.quick else 30
 
     @property
     def admm_iters(self) -> int:

@@ -486,8 +486,8 @@ def bench(
         bool,
         typer.Option(
             "--quick",
-            help="Short version for CI: every key from smaller runs (1 s lockstep holds, a 2 s realtime hold, "
-            "1 ADMM macro-iteration, one certificate scale); the figures are indicative only.",
+            help="Short version for CI: every key from smaller runs (0.5 s lockstep holds, a 1 s realtime hold, "
+            "a 2 s collect, 1 ADMM macro-iteration, one certificate scale); the figures are indicative only.",
         ),
     ] = False,
     json_: JsonOpt = False,
