@@ -224,8 +224,9 @@ def available_policies() -> list[str]:
     return ["vbl", "nn"] if have_nn else ["vbl"]
 
 
-def _collect(tmp: Path, seconds: float) -> Path:
-    """A short teacher collect run on rflh: the recorded inputs of the step benchmarks."""
+def _collect(tmp: Path, seconds: float, settle_s: float | None = None) -> Path:
+    """A short teacher collect run on rflh: the recorded inputs of the step benchmarks
+    (settle_s: the four-leg settles' length [s], the scenario's when None)."""
     import subprocess
     import sys
 
@@ -242,6 +243,8 @@ def _collect(tmp: Path, seconds: float) -> Path:
         "--out",
         str(out),
     ]
+    if settle_s is not None:
+        cmd += ["--set", f"gait.settle_s={settle_s}"]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise RuntimeError(f"bench: collect failed ({res.returncode}): {res.stdout[-400:]} {res.stderr[-400:]}")
@@ -394,7 +397,7 @@ def run_bench(cfg: BenchConfig, echo: Callable[[str], None] | None = None) -> di
             ("transports", lambda: bench_rtt(cfg)),
             ("stack", lambda: bench_stack(cfg, available_policies(), tmp)),
             ("realtime", lambda: bench_realtime(cfg, available_policies()[-1], tmp)),
-            ("collect", lambda: {"_collect_log": str(_collect(tmp, cfg.collect_s))}),
+            ("collect", lambda: {"_collect_log": str(_collect(tmp, cfg.collect_s, 1.0 if cfg.quick else None))}),
             ("steps", lambda: bench_steps(cfg, Path(res["_collect_log"]))),
             ("trainer", lambda: bench_trainer(cfg, Path(res["_collect_log"]))),
         ]
