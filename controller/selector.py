@@ -50,12 +50,15 @@ class CertifiedRegion:
 
 
 def outside_box(e: np.ndarray, box: np.ndarray = SAFETY_BOX) -> str:
-    """'' if |e_i| ≤ box_i for every component, else which part left the box and by how much."""
+    """'' if |e_i| ≤ box_i for every component, else which part left the box and by how much
+    (a NaN component is outside)."""
     e = np.asarray(e, dtype=float)
+    if (np.abs(e) <= box).all():
+        return ""  # the every-tick case: one comparison
     for name, sl, unit in _PARTS:
-        over = np.abs(e[sl]) > box[sl]
+        over = ~(np.abs(e[sl]) <= box[sl])  # NaN counts as outside
         if over.any():
-            i = int(np.argmax(np.abs(e[sl]) - box[sl]))
+            i = int(np.argmax(over)) if np.isnan(e[sl]).any() else int(np.argmax(np.abs(e[sl]) - box[sl]))
             return f"{name} error {float(e[sl][i]):+.3f} {unit} outside the Table I box ±{float(box[sl][i]):g}"
     return ""
 
@@ -67,7 +70,7 @@ def network_may_act(e: np.ndarray, region: CertifiedRegion | None, box: np.ndarr
         return why
     if region is not None:
         lvl = region.level(e)
-        if lvl > 1.0:
+        if not lvl <= 1.0:  # NaN counts as outside
             return f"error outside the certified region (xᵀPx = {lvl:.3g} > 1)"
     return ""
 

@@ -26,6 +26,8 @@ def test_box_reason_names_the_part_and_the_bound() -> None:
     e = np.zeros(N_E)
     e[7] = -1.2  # orientation, y
     assert outside_box(e) == "orientation error -1.200 rad outside the Table I box ±1"
+    e[7], e[4] = 0.0, np.nan
+    assert outside_box(e) == "velocity error +nan m/s outside the Table I box ±4"
 
 
 def test_certified_region_is_the_ellipsoid_in_scaled_coordinates() -> None:
