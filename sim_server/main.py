@@ -133,7 +133,7 @@ def run_sim(opts: SimOptions) -> SimResult:
                 if time.monotonic() - t_connect > opts.connect_timeout_s:
                     reason = "no_controller"
                     break
-                link.send_state(payload if payload is not None else wire.encode_state(state))
+                link.send_state(wire.encode_state(state))
                 continue
             cmd = rx.accept(payload)
             if isinstance(cmd, wire.Command):
