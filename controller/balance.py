@@ -419,7 +419,7 @@ class BalanceController:
         failure = ""
         selector = leave = ""
         if int(support.sum()) != 2:
-            mem.selector_pair, mem.selector_why, mem.selector_left = None, "", False
+            self._reset_selector(None)
         riccati_solved = False
         qp_res: QPResult | None = None
         source = "qp"
@@ -453,11 +453,13 @@ class BalanceController:
                 f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
                 if mem.P is not None:
                     net = self.networks.get(plan.pair) if plan.pair is not None else None
-                    if net is not None and int(support.sum()) == 2 and not ramp.any():
+                    if net is None or int(support.sum()) != 2 or ramp.any():
+                        net = None  # four feet, a ramp, or no network: the teacher
+                    else:
                         selector = self._select(plan.pair, e)  # type: ignore[arg-type]
                         if mem.selector_why:
                             net = None  # the teacher, for the rest of this two-leg phase
-                    if net is not None and int(support.sum()) == 2 and not ramp.any():
+                    if net is not None:
                         du = np.asarray(net(e), dtype=float).reshape(2, 3)
                         f_try = np.zeros((N_LEGS, 3))
                         f_try[support] = f_ref + du
@@ -517,12 +519,17 @@ class BalanceController:
         Returns the decision made now ("" if none)."""
         mem = self.mem
         if mem.selector_pair != pair:
-            mem.selector_pair, mem.selector_why, mem.selector_left = pair, "", False
+            self._reset_selector(pair)
         if mem.selector_why:
             return ""
         why = network_may_act(e, self.regions.get(pair))
         mem.selector_why = why
         return f"teacher for the rest of this two-leg phase: {why}" if why else ""
+
+    def _reset_selector(self, pair: str | None) -> None:
+        """A new two-leg phase on ``pair`` (None: not on two legs): the network may act again."""
+        mem = self.mem
+        mem.selector_pair, mem.selector_why, mem.selector_left = pair, "", False
 
     def shift_height_reference(self, dz: float) -> None:
         """Move the held CoM height reference by dz [m]: the estimate was corrected by dz (the

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -199,7 +200,7 @@ class Controller:
         self.cfg = cfg
         self.mem = ControllerMemory()
         self._info: dict[str, dict] = {}  # the last step_command's log records (take_log)
-        self.selector_log = []  # the selector's decisions (nn): loaded networks, teacher take-overs
+        self.selector_log: list[dict] = []  # the selector's decisions (nn): networks loaded, take-overs
         self._selector_pending: list[dict] = []  # decisions not yet logged (one /selector per tick)
         self.robot: RobotModel | None = None
         self.estimator: LegKalmanEstimator | None = None
@@ -208,7 +209,7 @@ class Controller:
         if cfg.policy in ("vbl", "nn"):
             networks, regions = _load_networks(cfg) if cfg.policy == "nn" else (None, None)
             # What the selector's safety rule checks for each network (logged on the first tick).
-            self.selector_log: list[dict] = [
+            self.selector_log = [
                 {"t": 0.0, "pair": pair, "event": "loaded",
                  "why": "certified region and Table I box" if region is not None
                  else "Table I box only: the network's certificate certifies no region"}
@@ -308,9 +309,12 @@ class Controller:
         return jc, self.take_log()
 
     def take_log(self) -> dict[str, dict]:
-        """The log records of the last :meth:`step_command` ``{topic: message}``, built now (once)."""
+        """The log records of the last :meth:`step_command` ``{topic: message}``, built now (once).
+
+        Records that are costly to build wait as a ``functools.partial`` over values of their tick
+        (fresh objects of that tick, never changed after it)."""
         info, self._info = self._info, {}
-        return {k: (v.build() if isinstance(v, _Later) else v) for k, v in info.items()}
+        return {k: (v() if isinstance(v, partial) else v) for k, v in info.items()}
 
     def step_command(self, st: wire.State, footholds: bytes | None = None) -> JointCommand:
         """One control tick: the command only. Its log records are built by :meth:`take_log`,
@@ -456,7 +460,7 @@ class Controller:
         ms = self.robot.update(est.p_base_world, est.quat_wxyz, est.v_base_world, est.w_base, st.q, st.dq)
         yaw = yaw_of(est.R_world_base)
         p_com = mem.payload.com_world(ms.p_com_world, yaw)
-        info["/estimate"] = _Later(_estimate_record, est)
+        info["/estimate"] = partial(_estimate_record, est)
         if mem.mode == Mode.DAMP:
             return self._damp(st)
         tilt = math.acos(min(1.0, max(-1.0, float(est.R_world_base[2, 2]))))
@@ -491,7 +495,7 @@ class Controller:
             )
             mem.payload_window = True
 
-        info["/com_model"] = _Later(_com_model_record, p_com, ms, mem.payload)
+        info["/com_model"] = partial(_com_model_record, p_com, ms, mem.payload)
         if plan.mode == Mode.STAND:
             if s_new.phase == Phase.FAULT:
                 if mem.fallback is None:
@@ -536,19 +540,6 @@ class Controller:
         return jc
 
 
-class _Later:
-    """A log record built when it is taken (:meth:`Controller.take_log`), from values of its tick
-    (fresh objects of that tick, never changed after it)."""
-
-    __slots__ = ("args", "fn")
-
-    def __init__(self, fn, *args) -> None:  # type: ignore[no-untyped-def]
-        self.fn, self.args = fn, args
-
-    def build(self) -> dict:
-        return self.fn(*self.args)
-
-
 def _estimate_record(est: Estimate) -> dict:
     return {
         "p": _arr(est.p_base_world),
@@ -571,11 +562,11 @@ def _com_model_record(p_com: np.ndarray, ms: ModelState, payload: PayloadEstimat
 
 def _log_balance(info: dict[str, dict], plan: sched.PhasePlan, out: BalanceOutput) -> None:
     """/reference, /e, /du, /u and /qp of a force-controlled tick (built when taken)."""
-    info["/reference"] = _Later(_reference_record, plan, out)
-    info["/e"] = _Later(lambda o: {"e": _arr(o.e)}, out)
-    info["/du"] = _Later(lambda o: {"du": _arr(o.delta_f), "source": o.source}, out)
-    info["/u"] = _Later(lambda o: {"f_world": _arr(o.f_world)}, out)
-    info["/qp"] = _Later(_qp_record, out)
+    info["/reference"] = partial(_reference_record, plan, out)
+    info["/e"] = partial(lambda o: {"e": _arr(o.e)}, out)
+    info["/du"] = partial(lambda o: {"du": _arr(o.delta_f), "source": o.source}, out)
+    info["/u"] = partial(lambda o: {"f_world": _arr(o.f_world)}, out)
+    info["/qp"] = partial(_qp_record, out)
 
 
 def _reference_record(plan: sched.PhasePlan, out: BalanceOutput) -> dict:

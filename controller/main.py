@@ -257,7 +257,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         "modes": ctrl.mode_history(),
         "fault_rules": rules.summary(),
         "fault_log": fault_log,
-        "selector": list(getattr(ctrl, "selector_log", [])),
+        "selector": list(ctrl.selector_log),
         "peak_rss_mb": peak_rss_mb(),
     }
     if ctrl.collector is not None:
