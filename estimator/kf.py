@@ -42,12 +42,13 @@ from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from scipy.linalg import lapack
 
 from estimator.config import EstimatorConfig, EstimatorError
+from estimator.filterpy_lean import kalman_filter_class
 from go2.constants import CONTROL_DT, E_P, E_R, E_V, E_W, GRAVITY, N_E, N_LEGS, N_MOTORS
 
+KalmanFilter = kalman_filter_class()  # filterpy's, without scipy.stats (estimator.filterpy_lean)
 N_X = 6 + 3 * N_LEGS  #: filter state size: p, v, four feet
 _G_WORLD = np.array([0.0, 0.0, -GRAVITY])
 _I3 = np.eye(3)

@@ -554,3 +554,26 @@ def test_standing_robot_in_mujoco():
     assert e.contact.all()
     assert max(errs) < 0.01
     assert max(verrs) < 0.05
+
+
+def test_filterpy_imported_without_scipy_stats_and_likelihood_still_works():
+    """The controller's import path loads filterpy's KalmanFilter but not scipy.stats (44 MB); the
+    class is filterpy's own, and a log-likelihood, if read, equals plain filterpy's."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "import controller.core, estimator.kf as k\n"
+        "assert 'scipy.stats' not in sys.modules and 'scipy.ndimage' not in sys.modules, 'scipy.stats loaded'\n"
+        "f = k.KalmanFilter(dim_x=2, dim_z=1); f.H = np.array([[1.0, 0.0]]); f.update(np.array([1.0]))\n"
+        "ll = f.log_likelihood\n"
+        "import filterpy, filterpy.kalman\n"
+        "assert filterpy.kalman.KalmanFilter is k.KalmanFilter\n"
+        "g = filterpy.kalman.KalmanFilter(dim_x=2, dim_z=1); g.H = f.H; g.update(np.array([1.0]))\n"
+        "print(ll, g.log_likelihood)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    ll, ref = (float(v) for v in out.stdout.split())
+    assert math.isfinite(ll) and ll == ref
