@@ -62,7 +62,7 @@ from controller.payload import (
 )
 from controller.robot_model import ModelState, RobotModel
 from controller.schedule import Mode, Phase, ScheduleConfig, ScheduleEvents, ScheduleState
-from controller.selector import CertifiedRegion
+from controller.selector import CertifiedRegion, nominal_line
 from controller.so3 import rot_to_quat
 from estimator.config import EstimatorConfig
 from estimator.kf import Estimate, LegKalmanEstimator
@@ -169,8 +169,11 @@ class ControllerMemory:
     four_leg_only: bool = False  # asked once: no further two-leg phase
 
 
-def _load_networks(cfg: ControllerConfig) -> tuple[dict[str, DuPolicy], dict[str, CertifiedRegion | None]]:
-    """The network of each pair and its certified region (None: its certificate certifies nothing)."""
+def _load_networks(
+    cfg: ControllerConfig,
+) -> tuple[dict[str, DuPolicy], dict[str, CertifiedRegion | None], dict[str, np.ndarray | None]]:
+    """The network of each pair, its certified region (None: its certificate certifies nothing)
+    and its nominal support line (None: the file does not store it)."""
     if not cfg.nn_models:
         raise ControllerError(
             "policy: 'nn' needs a trained network per pair (nn_models is empty; "
@@ -180,6 +183,7 @@ def _load_networks(cfg: ControllerConfig) -> tuple[dict[str, DuPolicy], dict[str
 
     nets: dict[str, DuPolicy] = {}
     regions: dict[str, CertifiedRegion | None] = {}
+    stances: dict[str, np.ndarray | None] = {}
     for pair, path in cfg.nn_models:
         try:
             policy, cert, meta = load_model(path)
@@ -189,10 +193,24 @@ def _load_networks(cfg: ControllerConfig) -> tuple[dict[str, DuPolicy], dict[str
             raise ControllerError(f"nn_models[{pair}]: {path} is a network for {meta.get('pair')!r}")
         nets[pair] = policy
         regions[pair] = CertifiedRegion.from_certificate(cert, policy.e_scale)
+        stances[pair] = nominal_line(meta)
     missing = [p for p in PAIRS if p not in nets]
     if missing:
         raise ControllerError(f"nn_models: no network for {', '.join(missing)}; allowed: one per pair")
-    return nets, regions
+    return nets, regions, stances
+
+
+def _selector_checks(region: CertifiedRegion | None, line: np.ndarray | None) -> str:
+    """What the selector checks for a network, in words (its "loaded" log entry)."""
+    checks = ["the Table I box"]
+    if region is not None:
+        checks.append("its certified region")
+    if line is not None:
+        checks.append("its nominal support line")
+    notes = [] if region is not None else ["no certified region (its stored certificate certifies none)"]
+    if line is None:
+        notes.append("no nominal support line stored (stance not checked)")
+    return "checks " + ", ".join(checks) + ("; " + "; ".join(notes) if notes else "")
 
 
 class Controller:
@@ -207,12 +225,10 @@ class Controller:
         self.teacher: BalanceController | None = None
         self.collector = Collector(cfg.collect, cfg.balance) if cfg.collect is not None else None
         if cfg.policy in ("vbl", "nn"):
-            networks, regions = _load_networks(cfg) if cfg.policy == "nn" else (None, None)
+            networks, regions, stances = _load_networks(cfg) if cfg.policy == "nn" else (None, None, None)
             # What the selector's safety rule checks for each network (logged on the first tick).
             self.selector_log = [
-                {"t": 0.0, "pair": pair, "event": "loaded",
-                 "why": "certified region and Table I box" if region is not None
-                 else "Table I box only: the network's certificate certifies no region"}
+                {"t": 0.0, "pair": pair, "event": "loaded", "why": _selector_checks(region, (stances or {}).get(pair))}
                 for pair, region in (regions or {}).items()
             ]
             self._selector_pending = list(self.selector_log)
@@ -221,7 +237,7 @@ class Controller:
             rolling = cfg.gait is not None and cfg.gait.rolling_odometry
             kin = gaitseq.RollingFeet(cfg.gait.foot_radius_m) if rolling else None  # type: ignore[union-attr]
             self.estimator = LegKalmanEstimator(cfg.estimator, kinematics=kin)
-            self.teacher = BalanceController(cfg.balance, self.robot, networks, regions)
+            self.teacher = BalanceController(cfg.balance, self.robot, networks, regions, stances)
             self.mem.payload = PayloadEstimate(mass_kg=self.robot.mass_kg)
 
     @property

@@ -83,17 +83,28 @@ def smoothstep_rate(s: float) -> float:
     return 6.0 * s * (1.0 - s) if 0.0 < s < 1.0 else 0.0
 
 
+def _pair_error(pair: str) -> ScheduleError:
+    return ScheduleError(f"pair: {pair!r} is not allowed; allowed: {', '.join(PAIRS)}")
+
+
+_SUPPORT_MASK = {pair: np.array([leg in legs for leg in LEGS]) for pair, legs in PAIRS.items()}
+_SUPPORT_LEGS = {pair: (int(np.flatnonzero(m)[0]), int(np.flatnonzero(m)[1])) for pair, m in _SUPPORT_MASK.items()}
+
+
 def support_mask(pair: str) -> np.ndarray:
-    """(4,) bool of a pair's supporting legs, interface order FR, FL, RR, RL."""
-    if pair not in PAIRS:
-        raise ScheduleError(f"pair: {pair!r} is not allowed; allowed: {', '.join(PAIRS)}")
-    return np.array([leg in PAIRS[pair] for leg in LEGS])
+    """(4,) bool of a pair's supporting legs, interface order FR, FL, RR, RL (a fresh array)."""
+    m = _SUPPORT_MASK.get(pair)
+    if m is None:
+        raise _pair_error(pair)
+    return m.copy()
 
 
 def support_legs(pair: str) -> tuple[int, int]:
     """Interface indices (a, b) of a pair's supporting legs, in interface order."""
-    a, b = (int(i) for i in np.flatnonzero(support_mask(pair)))
-    return a, b
+    ab = _SUPPORT_LEGS.get(pair)
+    if ab is None:
+        raise _pair_error(pair)
+    return ab
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,14 @@ In a two-leg phase the network of the supporting diagonal gives δu only while t
 inside the Table I box (``go2.constants.SAFETY_BOX``) and inside the network's certified
 region, the Lyapunov ellipsoid {x : xᵀ P x ≤ 1} in the scaled coordinates x = e / e_scale of
 its certificate. A network whose certificate is infeasible (or absent) has no certified
-region: the box alone applies, and the controller says so when it loads it. Once the error
+region: the box alone applies, and the controller says so when it loads it.
+
+Both the imitation and the certificate are of one plant: the teacher's model with the support
+feet where the dataset had them (its nominal model, ``r_feet_world``). The CoM may move along the
+support line (the dataset's targets do), but feet placed differently, a support line longer,
+shorter or turned, make another plant that neither covers. So a two-leg phase whose support line
+(foot a → foot b, in the heading frame) differs from the network's by more than
+``max_stance_change_m`` is the teacher's from its start (:func:`stance_change`). Once the error
 leaves, the teacher (VBL-QP) takes over for the rest of that two-leg phase (no chattering
 between the two); if the error leaves the box under the teacher too, the caller goes back to
 four legs. Every decision carries a one-line reason for the log.
@@ -75,4 +82,24 @@ def network_may_act(e: np.ndarray, region: CertifiedRegion | None, box: np.ndarr
     return ""
 
 
-__all__ = ["CertifiedRegion", "network_may_act", "outside_box"]
+def nominal_line(meta: dict) -> np.ndarray | None:
+    """The support line (2,) [m] of a model file's nominal model, in its heading frame (the collect
+    run's; it starts facing +x): foot b − foot a of ``nominal_model.r_feet_world``, or None if the
+    file does not store it."""
+    r = (meta.get("nominal_model") or {}).get("r_feet_world")
+    if r is None:
+        return None
+    r = np.asarray(r, dtype=float).reshape(2, 3)
+    return r[1, :2] - r[0, :2]
+
+
+def stance_change(p_support_world: np.ndarray, R_heading: np.ndarray, line: np.ndarray) -> float:
+    """How far this support line is from a network's [m]: ‖(R_headingᵀ (p_b − p_a))_xy − line‖,
+    p_support_world (2, 3) the support feet in interface order, R_heading (3, 3) world ← heading
+    frame. Invariant to where the robot stands and which way it faces."""
+    p = np.asarray(p_support_world, dtype=float)
+    d = np.asarray(R_heading, dtype=float).T @ (p[1] - p[0])
+    return float(np.hypot(d[0] - line[0], d[1] - line[1]))
+
+
+__all__ = ["CertifiedRegion", "network_may_act", "nominal_line", "outside_box", "stance_change"]

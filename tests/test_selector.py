@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from controller.balance import BalanceConfig, BalanceController
 from controller.robot_model import RobotModel
-from controller.selector import CertifiedRegion, network_may_act, outside_box
+from controller.selector import CertifiedRegion, network_may_act, nominal_line, outside_box, stance_change
 from go2.constants import N_E, SAFETY_BOX
 
 
@@ -58,3 +58,42 @@ def test_teacher_takes_over_for_the_rest_of_the_two_leg_phase() -> None:
     assert ctl._select("rflh", inside) == "" and ctl.mem.selector_why != ""
     # A new two-leg phase (the other pair) lets the network act again.
     assert ctl._select("lfrh", inside) == "" and ctl.mem.selector_why == ""
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-np.pi, np.pi), st.floats(-5.0, 5.0), st.floats(-5.0, 5.0), st.floats(-0.1, 0.1), st.floats(-0.1, 0.1))
+def test_stance_change_is_the_line_difference_wherever_the_robot_stands(yaw, x, y, dx, dy) -> None:
+    r = np.array([[0.207, -0.152, -0.249], [-0.181, 0.132, -0.249]])  # the shipped rflh's nominal feet
+    line = nominal_line({"nominal_model": {"r_feet_world": r.tolist()}})
+    assert line is not None and np.allclose(line, r[1, :2] - r[0, :2])
+    feet = r.copy()
+    feet[1, :2] += (dx, dy)  # foot b moved: the line changes by exactly (dx, dy)
+    R = _rot_z(yaw)
+    world = feet @ R.T + np.array([x, y, 0.3])  # the same stance, turned and moved
+    assert stance_change(world, R, line) == pytest.approx(np.hypot(dx, dy), abs=1e-9)
+
+
+def test_network_keeps_out_of_a_phase_whose_support_line_is_not_its_own() -> None:
+    r = np.array([[0.207, -0.152, -0.249], [-0.181, 0.132, -0.249]])
+    line = nominal_line({"nominal_model": {"r_feet_world": r.tolist()}})
+    assert nominal_line({"nominal_model": {}}) is None
+    ctl = BalanceController(BalanceConfig(), RobotModel(), networks={}, regions={"rflh": None}, stances={"rflh": line})
+    e, R = np.zeros(N_E), np.eye(3)
+    near = r.copy()
+    near[1, 0] -= 0.04  # 4 cm longer: within the default 5 cm
+    assert ctl._select("rflh", e, near, R) == "" and ctl.mem.selector_why == ""
+    ctl._reset_selector(None)  # four legs between the phases
+    far = r.copy()
+    far[1, 0] -= 0.07  # a peg 7 cm off the nominal step
+    why = ctl._select("rflh", e, far, R)
+    assert why.startswith("teacher for this two-leg phase: support line 70 mm from the network's nominal stance")
+    assert ctl._select("rflh", e, far, R) == "" and ctl.mem.selector_why != ""  # for the whole phase
+    # A pair without a stored line is not checked.
+    assert ctl._select("lfrh", e, far, R) == "" and ctl.mem.selector_why == ""
+    with pytest.raises(Exception, match="max_stance_change_m"):
+        BalanceConfig(max_stance_change_m=0.0)
