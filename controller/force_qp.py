@@ -119,7 +119,6 @@ class ForceQP:
         self._l = np.zeros(_N_ROWS)
         self._u = np.zeros(_N_ROWS)
         self._f_ref_all = np.zeros((N_LEGS, 3))
-        self._prev = np.zeros(_N_X)
         self._solver = osqp.OSQP()
         self._solver.setup(
             self._P_qp,
@@ -184,43 +183,42 @@ class ForceQP:
 
         cfg = self.cfg
         c = self._c
-        q = self._q
-        lo = self._l
-        up = self._u
-        f_ref = self._f_ref_all
-        f_ref.fill(0.0)
-        q.fill(0.0)
-        g = B_stance.T @ (P @ e)  # (3n,)
-        prev = self._prev
+        g = (B_stance.T @ (P @ e)).tolist()  # (3n,)
         if delta_f_prev is None:
-            prev.fill(0.0)
+            prev = [0.0] * _N_X
         else:
-            prev[:] = np.reshape(delta_f_prev, _N_X)
+            prev = np.reshape(delta_f_prev, _N_X).tolist()
+        # Python floats, not numpy scalars: a tick's ~60 bound values cost ~25 µs less this way.
+        fr = np.asarray(f_ref_stance, dtype=float).tolist()
+        q = [0.0] * _N_X
+        lo = [0.0] * _N_ROWS  # a swing foot's rows: δf = 0
+        up = [0.0] * _N_ROWS
+        f_ref_l = [0.0] * _N_X
+        two_s = 2.0 * cfg.smoothing
         j = 0
-        for leg in range(N_LEGS):
+        for leg, in_stance in enumerate(stance_b.tolist()):
+            if not in_stance:
+                continue
             r0 = _ROWS_PER_FOOT * leg
             x0 = 3 * leg
-            if stance_b[leg]:
-                fx, fy, fz = f_ref_stance[j]
-                f_ref[leg, 0], f_ref[leg, 1], f_ref[leg, 2] = fx, fy, fz
-                q[x0 : x0 + 3] = 2.0 * g[3 * j : 3 * j + 3] - 2.0 * cfg.smoothing * prev[x0 : x0 + 3]
-                # Rows on δf: (δx − cδz) ≤ c fz − fx, (δx + cδz) ≥ −fx − c fz, same for y, δz in bounds.
-                lo[r0] = -_INF
-                up[r0] = c * fz - fx
-                lo[r0 + 1] = -fx - c * fz
-                up[r0 + 1] = _INF
-                lo[r0 + 2] = -_INF
-                up[r0 + 2] = c * fz - fy
-                lo[r0 + 3] = -fy - c * fz
-                up[r0 + 3] = _INF
-                lo[r0 + 4] = cfg.f_min - fz
-                up[r0 + 4] = cfg.f_max - fz
-                j += 1
-            else:
-                lo[r0 : r0 + _ROWS_PER_FOOT] = 0.0
-                up[r0 : r0 + _ROWS_PER_FOOT] = 0.0
+            fx, fy, fz = fr[j]
+            f_ref_l[x0], f_ref_l[x0 + 1], f_ref_l[x0 + 2] = fx, fy, fz
+            for k in range(3):
+                q[x0 + k] = 2.0 * g[3 * j + k] - two_s * prev[x0 + k]
+            # Rows on δf: (δx − cδz) ≤ c fz − fx, (δx + cδz) ≥ −fx − c fz, same for y, δz in bounds.
+            lo[r0], up[r0] = -_INF, c * fz - fx
+            lo[r0 + 1], up[r0 + 1] = -fx - c * fz, _INF
+            lo[r0 + 2], up[r0 + 2] = -_INF, c * fz - fy
+            lo[r0 + 3], up[r0 + 3] = -fy - c * fz, _INF
+            lo[r0 + 4], up[r0 + 4] = cfg.f_min - fz, cfg.f_max - fz
+            j += 1
+        self._q[:] = q
+        self._l[:] = lo
+        self._u[:] = up
+        f_ref = self._f_ref_all
+        f_ref.reshape(_N_X)[:] = f_ref_l
         solver = self._solver
-        solver.update(q=q, l=lo, u=up)
+        solver.update(q=self._q, l=self._l, u=self._u)
         res = solver.solve(raise_error=False)
         status = str(res.info.status)
         ok = status == "solved"
