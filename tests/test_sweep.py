@@ -372,3 +372,13 @@ def test_sweep_gait_one_real_short_run(tmp_path: Path) -> None:
     assert saved["complete"] and len(saved["rows"]) == 1 and saved["rows"][0]["rc"] == 0
     assert (out / "table.md").read_text().startswith("| variant | policy |")
     assert (out / "s1-vbl" / "report.json").is_file()
+
+
+def test_sweep_gait_runs_jobs_in_parallel_threads(tmp_path: Path) -> None:
+    """--jobs 2 launches runs from worker threads (no signal handler may be set there)."""
+    out = tmp_path / "jobs"
+    res = _cli("sweep-gait", "--policies", "stand", "--variant", "a:seed=1", "--variant", "b:seed=2",
+               "--duration", "0.5", "--jobs", "2", "--out", str(out), timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    rows = json.loads((out / "sweep.json").read_text())["rows"]
+    assert sorted(r["variant"] for r in rows) == ["a", "b"] and all(r["rc"] == 0 for r in rows)

@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -102,7 +103,10 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
         ctl_died_first: int | None = None
         # Ctrl-C must reach this loop even when the launcher was started with SIGINT ignored (a
         # background job of a non-interactive shell inherits SIG_IGN); its children handle it too.
-        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+        # Only the main thread may set handlers: a run launched from a worker thread (sweep-gait
+        # --jobs N) leaves Ctrl-C to the main thread, and its children get it from the terminal.
+        in_main = threading.current_thread() is threading.main_thread()
+        old_int = signal.signal(signal.SIGINT, signal.default_int_handler) if in_main else None
         try:
             while sim_p.poll() is None:
                 if ctl_died_first is None and ctl_p.poll() is not None:
@@ -116,7 +120,8 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
                 if p.poll() is None:
                     p.send_signal(signal.SIGINT)
         finally:
-            signal.signal(signal.SIGINT, old_int)
+            if in_main:
+                signal.signal(signal.SIGINT, old_int)
         # The simulator is done (or interrupted): stop the controller cleanly.
         if ctl_p.poll() is None:
             try:
