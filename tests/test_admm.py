@@ -20,6 +20,7 @@ from trainer.network import (
     output_scale,
     pretrain,
     scale_dataset,
+    single_threaded_torch,
     transformed_operator_torch,
 )
 
@@ -92,6 +93,17 @@ def test_pretrain_fits_linear_teacher() -> None:
     assert mse(W, x, y) < 0.05
     with pytest.raises(TrainError, match="epochs"):
         PretrainConfig(epochs=0)
+
+
+def test_single_threaded_torch_restores_the_thread_count() -> None:
+    before = torch.get_num_threads()
+    with single_threaded_torch():
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    Ad, Bd, K, box = _chain(1)
+    x, y, _ = _data(K, box, 200, seed=0)
+    pretrain(x, y, PretrainConfig(epochs=2, seed=0))  # decorated: leaves the count as it found it
+    assert torch.get_num_threads() == before
 
 
 def _small_admm(n_pairs: int, n_data: int, pre_epochs: int, cfg: AdmmConfig):

@@ -32,6 +32,7 @@ from trainer.certificate import (
     scale_system,
     sector_alpha,
     sector_vertex_radius,
+    single_threaded_blas,
     solve_certificate,
     spectral_radius,
     stack_operator,
@@ -292,6 +293,22 @@ def test_conditioning_is_a_congruence() -> None:
     rc = recentred_conditioning(Q1, q2)
     np.testing.assert_allclose(rc.T @ Q1 @ rc.T.T, np.eye(n_x), atol=1e-10)
     np.testing.assert_allclose(rc.d**2 * q2, 1.0, rtol=1e-12)
+
+
+def test_single_threaded_blas_restores_the_thread_counts() -> None:
+    from threadpoolctl import threadpool_info
+
+    def blas() -> list[int]:
+        return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
+    before = blas()
+    assert before, "no BLAS found in this process"
+    with single_threaded_blas():
+        assert blas() == [1] * len(before)
+    assert blas() == before
+    with pytest.raises(RuntimeError), single_threaded_blas():
+        raise RuntimeError("inside")
+    assert blas() == before
 
 
 def test_equilibrated_min_eig() -> None:

@@ -55,7 +55,15 @@ from trainer.certificate import (
     transformed_operator,
     vbar_from_scale,
 )
-from trainer.network import TrainError, Weights, _check_xy, _progress, mse, transformed_operator_torch
+from trainer.network import (
+    TrainError,
+    Weights,
+    _check_xy,
+    _progress,
+    mse,
+    single_threaded_torch,
+    transformed_operator_torch,
+)
 
 #: Statuses whose (Q, L) the ADMM step may use (the final certificate demands "optimal").
 USABLE = (OPTIMAL, "optimal_inaccurate")
@@ -317,6 +325,7 @@ def _residual(W: Weights, v_bar: np.ndarray, ql: _QL) -> np.ndarray:
     return Nt @ ql.Q - ql.L
 
 
+@single_threaded_torch()
 def admm_train(
     A_d: np.ndarray,
     B_d: np.ndarray,

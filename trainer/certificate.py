@@ -42,15 +42,17 @@ sampled verification with the real nonlinear network count as feasible.
 
 from __future__ import annotations
 
+import contextlib
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import cvxpy as cp
 import numpy as np
 import scipy.linalg
+from threadpoolctl import threadpool_limits
 
 from controller.nn_policy import TanhPolicy
 from go2.constants import N_E, SAFETY_BOX
@@ -324,6 +326,22 @@ SCS_OPTIONS: dict[str, Any] = {"eps_abs": 1e-7, "eps_rel": 1e-7}
 _NO_POINT = ("solver_error", "infeasible", "unbounded", "infeasible_inaccurate", "unbounded_inaccurate")
 
 
+@contextlib.contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """BLAS (OpenBLAS) on one thread inside the block, its previous counts restored after
+    (``threadpoolctl``).
+
+    Why, around the solver calls: Clarabel's PSD cones call LAPACK/BLAS through scipy's OpenBLAS on
+    matrices of at most 64 × 64, too small for its threads to help, and between calls its worker
+    spin-waits: over one Go2 (Q, L) SDP solve on the 2-core bench host 30 % of the CPU samples were
+    OpenBLAS's ``blas_thread_server``, competing with Clarabel's own (faer) threads. On one thread
+    the iterates are bit-identical (checked on the four solves of a bench run) and the solve took
+    8.1–8.4 s instead of 12.5–14.1 s with the other core busy. Clarabel's own threads are left alone.
+    """
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 def solve_problem(
     problem: cp.Problem, solvers: Sequence[str], max_iter: int | None = None
 ) -> tuple[str, str, list[dict]]:
@@ -340,7 +358,7 @@ def solve_problem(
         t0 = time.perf_counter()
         entry: dict[str, Any] = {"solver": name}
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), single_threaded_blas():
                 warnings.simplefilter("ignore", UserWarning)  # inaccuracy shows in the status
                 if name == "SCS":
                     iters = SCS_MAX_ITERS if max_iter is None else max_iter

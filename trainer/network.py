@@ -7,8 +7,10 @@ y = δu / du_scale. ``output_scale`` is the one place that decides du_scale.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -124,6 +126,25 @@ def _progress(enabled: bool, total: int, description: str):
     return prog, prog.add_task(description, total=total)
 
 
+@contextlib.contextmanager
+def single_threaded_torch() -> Iterator[None]:
+    """torch on one intra-op thread inside the block, its previous count restored after.
+
+    Why, around the Adam loops (``pretrain``, ``trainer.admm.admm_train``): their tensors are
+    512-sample batches through 10-wide layers, too small for a second thread to help, and with the
+    other core of the 2-core bench host busy each of torch's parallel BLAS calls waits for a
+    descheduled thread: 10 ADMM epochs over 2000 samples took a median 2.0–3.3 s (up to 16 s) on
+    two threads and 0.075 s on one. The weights come out bit-identical.
+    """
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+@single_threaded_torch()
 def pretrain(
     x: np.ndarray,
     y: np.ndarray,
