@@ -55,7 +55,7 @@ import numpy as np
 from controller.force_qp import ForceQP, ForceQPConfig, QPResult
 from controller.robot_model import ModelState, RobotModel, stance_torques
 from controller.schedule import PhasePlan
-from controller.selector import CertifiedRegion, network_may_act, outside_box, stance_change
+from controller.selector import CertifiedRegion, NominalPlant, network_may_act, outside_box, plant_mismatch
 from controller.so3 import hat, yaw_rot
 from controller.stand import JointCommand
 from controller.vbl import (
@@ -95,9 +95,11 @@ class BalanceConfig:
     stance legs; friction_vel_rad_s: velocity scale of the smooth sign tanh(q̇/v_s) [rad/s];
     qp_fail_limit: consecutive failed ticks that end force control; ki_com: integral gain on
     the CoM position error on four feet [N/(m·s)] per axis; f_int_max_n: its bound [N];
-    int_decay_s: its decay time constant on two feet [s]; max_stance_change_m: a network acts in
-    a two-leg phase only if the support line is within this of its nominal one [m]
-    (:func:`controller.selector.stance_change`; 5 cm, ~10 % of the Go2's 0.48 m diagonal).
+    int_decay_s: its decay time constant on two feet [s]; max_stance_change_m [m],
+    max_mass_change [fraction]: a network acts in a two-leg phase only if the support line is
+    within this of its nominal one and the estimated mass within this of its nominal mass
+    (:func:`controller.selector.plant_mismatch`; 5 cm, ~10 % of the Go2's 0.48 m diagonal; 3 %,
+    0.46 kg of the Go2's 15.2 kg).
     """
 
     q_diag: tuple[float, ...] = tuple(float(v) for v in Q_DIAG_DEFAULT)
@@ -119,13 +121,15 @@ class BalanceConfig:
     f_int_max_n: float = 15.0
     int_decay_s: float = 0.3
     max_stance_change_m: float = 0.05
+    max_mass_change: float = 0.03
 
     def __post_init__(self) -> None:
         for name in ("q_diag", "q_diag_four"):
             qd = getattr(self, name)
             if len(qd) != N_E or any(not (math.isfinite(v) and v >= 0.0) for v in qd):
                 raise BalanceError(f"balance.{name}: {qd!r} is not allowed (needs {N_E} finite values >= 0)")
-        positive = ("r_weight", "mu", "f_max", "friction_vel_rad_s", "int_decay_s", "max_stance_change_m")
+        positive = ("r_weight", "mu", "f_max", "friction_vel_rad_s", "int_decay_s", "max_stance_change_m",
+                    "max_mass_change")
         for name in positive:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
@@ -311,7 +315,7 @@ class BalanceController:
         robot: RobotModel,
         networks: dict[str, DuPolicy] | None = None,
         regions: dict[str, CertifiedRegion | None] | None = None,
-        stances: dict[str, np.ndarray | None] | None = None,
+        plants: dict[str, NominalPlant] | None = None,
     ) -> None:
         self.cfg = cfg
         self._damping = robot.joint_damping.copy()
@@ -319,7 +323,7 @@ class BalanceController:
         self.qp = ForceQP(cfg.qp_config())
         self.networks = dict(networks or {})
         self.regions = dict(regions or {})  # per pair: the network's certified region (None: box only)
-        self.stances = dict(stances or {})  # per pair: its nominal support line (None: not checked)
+        self.plants = dict(plants or {})  # per pair: the network's nominal plant (absent: not checked)
         self.mem = BalanceMemory()
         self._JiRt = np.eye(3)
         self._Q_R = {
@@ -377,9 +381,7 @@ class BalanceController:
         """The periodic re-solve, one sign-iteration step per tick (:class:`SignRiccati`): every
         ``riccati_every`` ticks a solve starts from this tick's A, B; when it converges (~9 ticks
         later) its P and the J⁻¹R_dᵀ of its start replace the held ones. A failed re-solve keeps
-        the previous P. Returns whether P was replaced this tick. Not called on a network's ticks
-        (~35 µs each): a network needs no P, and if the selector hands the phase back to the
-        teacher it starts from the P solved when the phase began, with a re-solve at once."""
+        the previous P. Returns whether P was replaced this tick."""
         mem = self.mem
         job = mem.riccati_job
         if job is None:
@@ -451,26 +453,22 @@ class BalanceController:
                     if ric_fail and mem.P is None:
                         failure = ric_fail
                     self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
-                    refresh_due = False
                 else:
                     # B is built below if the QP runs (a network's tick does not need it), with the
                     # J⁻¹R_dᵀ held before this tick's refresh.
                     B, JiRt = None, self._JiRt
-                    refresh_due = True
+                    riccati_solved = self._refresh_riccati(body, ref, r, f_ref4[loaded], support, loaded)
+                mem.ticks_since_riccati += 1
                 f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
-                net = None
                 if mem.P is not None:
                     net = self.networks.get(plan.pair) if plan.pair is not None else None
                     if net is None or int(support.sum()) != 2 or ramp.any():
                         net = None  # four feet, a ramp, or no network: the teacher
                     else:
-                        selector = self._select(plan.pair, e, p_contact[support], ref.R_world_base)  # type: ignore[arg-type]
+                        selector = self._select(plan.pair, e, p_contact[support], ref.R_world_base,  # type: ignore[arg-type]
+                                                body.mass_kg)
                         if mem.selector_why:
                             net = None  # the teacher, for the rest of this two-leg phase
-                if refresh_due and net is None:
-                    riccati_solved = self._refresh_riccati(body, ref, r, f_ref4[loaded], support, loaded)
-                mem.ticks_since_riccati += 1
-                if mem.P is not None:
                     if net is not None:
                         du = np.asarray(net(e), dtype=float).reshape(2, 3)
                         f_try = np.zeros((N_LEGS, 3))
@@ -526,22 +524,21 @@ class BalanceController:
         return jc, out
 
     def _select(self, pair: str, e: np.ndarray, p_support: np.ndarray | None = None,
-                R_heading: np.ndarray | None = None) -> str:
+                R_heading: np.ndarray | None = None, mass_kg: float | None = None) -> str:
         """The selector's safety rule (:mod:`controller.selector`) for a network tick: latches the
         teacher for the rest of this two-leg phase when e leaves the box or the certified region,
-        or, at the phase's first tick, when its support line (p_support (2, 3) world, R_heading
-        world ← heading) is not the network's. Returns the decision made now ("" if none)."""
+        or, at the phase's first tick, when its plant is not the network's (support feet
+        p_support (2, 3) world, R_heading world ← heading, mass_kg the estimated mass).
+        Returns the decision made now ("" if none)."""
         mem = self.mem
         if mem.selector_pair != pair:
             self._reset_selector(pair)
-            line = self.stances.get(pair)
-            if line is not None and p_support is not None and R_heading is not None:
-                d = stance_change(p_support, R_heading, line)
-                lim = self.cfg.max_stance_change_m
-                if not d <= lim:
-                    mem.selector_why = (f"support line {d * 1e3:.0f} mm from the network's nominal stance "
-                                        f"(max {lim * 1e3:.0f} mm): outside the plant it imitates and was certified on")
-                    return f"teacher for this two-leg phase: {mem.selector_why}"
+            if p_support is not None and R_heading is not None and mass_kg is not None:
+                why = plant_mismatch(self.plants.get(pair), p_support, R_heading, mass_kg,
+                                     self.cfg.max_stance_change_m, self.cfg.max_mass_change)
+                if why:
+                    mem.selector_why = why
+                    return f"teacher for this two-leg phase: {why}"
         if mem.selector_why:
             return ""
         why = network_may_act(e, self.regions.get(pair))

@@ -62,7 +62,7 @@ from controller.payload import (
 )
 from controller.robot_model import ModelState, RobotModel
 from controller.schedule import Mode, Phase, ScheduleConfig, ScheduleEvents, ScheduleState
-from controller.selector import CertifiedRegion, nominal_line
+from controller.selector import CertifiedRegion, NominalPlant
 from controller.so3 import rot_to_quat
 from estimator.config import EstimatorConfig
 from estimator.kf import Estimate, LegKalmanEstimator
@@ -171,9 +171,9 @@ class ControllerMemory:
 
 def _load_networks(
     cfg: ControllerConfig,
-) -> tuple[dict[str, DuPolicy], dict[str, CertifiedRegion | None], dict[str, np.ndarray | None]]:
+) -> tuple[dict[str, DuPolicy], dict[str, CertifiedRegion | None], dict[str, NominalPlant]]:
     """The network of each pair, its certified region (None: its certificate certifies nothing)
-    and its nominal support line (None: the file does not store it)."""
+    and its nominal plant (the selector's domain checks)."""
     if not cfg.nn_models:
         raise ControllerError(
             "policy: 'nn' needs a trained network per pair (nn_models is empty; "
@@ -183,7 +183,7 @@ def _load_networks(
 
     nets: dict[str, DuPolicy] = {}
     regions: dict[str, CertifiedRegion | None] = {}
-    stances: dict[str, np.ndarray | None] = {}
+    plants: dict[str, NominalPlant] = {}
     for pair, path in cfg.nn_models:
         try:
             policy, cert, meta = load_model(path)
@@ -193,23 +193,27 @@ def _load_networks(
             raise ControllerError(f"nn_models[{pair}]: {path} is a network for {meta.get('pair')!r}")
         nets[pair] = policy
         regions[pair] = CertifiedRegion.from_certificate(cert, policy.e_scale)
-        stances[pair] = nominal_line(meta)
+        plants[pair] = NominalPlant.from_meta(meta)
     missing = [p for p in PAIRS if p not in nets]
     if missing:
         raise ControllerError(f"nn_models: no network for {', '.join(missing)}; allowed: one per pair")
-    return nets, regions, stances
+    return nets, regions, plants
 
 
-def _selector_checks(region: CertifiedRegion | None, line: np.ndarray | None) -> str:
+def _selector_checks(region: CertifiedRegion | None, plant: NominalPlant | None) -> str:
     """What the selector checks for a network, in words (its "loaded" log entry)."""
     checks = ["the Table I box"]
+    notes = []
     if region is not None:
         checks.append("its certified region")
-    if line is not None:
-        checks.append("its nominal support line")
-    notes = [] if region is not None else ["no certified region (its stored certificate certifies none)"]
-    if line is None:
-        notes.append("no nominal support line stored (stance not checked)")
+    else:
+        notes.append("no certified region (its stored certificate certifies none)")
+    for what, have in (("support line", plant is not None and plant.line is not None),
+                       ("mass", plant is not None and plant.mass_kg is not None)):
+        if have:
+            checks.append(f"its nominal {what}")
+        else:
+            notes.append(f"no nominal {what} stored (not checked)")
     return "checks " + ", ".join(checks) + ("; " + "; ".join(notes) if notes else "")
 
 
@@ -225,10 +229,10 @@ class Controller:
         self.teacher: BalanceController | None = None
         self.collector = Collector(cfg.collect, cfg.balance) if cfg.collect is not None else None
         if cfg.policy in ("vbl", "nn"):
-            networks, regions, stances = _load_networks(cfg) if cfg.policy == "nn" else (None, None, None)
+            networks, regions, plants = _load_networks(cfg) if cfg.policy == "nn" else (None, None, None)
             # What the selector's safety rule checks for each network (logged on the first tick).
             self.selector_log = [
-                {"t": 0.0, "pair": pair, "event": "loaded", "why": _selector_checks(region, (stances or {}).get(pair))}
+                {"t": 0.0, "pair": pair, "event": "loaded", "why": _selector_checks(region, (plants or {}).get(pair))}
                 for pair, region in (regions or {}).items()
             ]
             self._selector_pending = list(self.selector_log)
@@ -237,7 +241,7 @@ class Controller:
             rolling = cfg.gait is not None and cfg.gait.rolling_odometry
             kin = gaitseq.RollingFeet(cfg.gait.foot_radius_m) if rolling else None  # type: ignore[union-attr]
             self.estimator = LegKalmanEstimator(cfg.estimator, kinematics=kin)
-            self.teacher = BalanceController(cfg.balance, self.robot, networks, regions, stances)
+            self.teacher = BalanceController(cfg.balance, self.robot, networks, regions, plants)
             self.mem.payload = PayloadEstimate(mass_kg=self.robot.mass_kg)
 
     @property

@@ -136,10 +136,11 @@ class GaitConfig:
     line_frac_max: float = 0.7
     # Footholds are jittered about the course (up to 0.05 m) and the planned body lags when the CoM
     # advance limit clips a skewed shift: 0.06 m left the next peg of a foot out of reach of the
-    # search (pegs.jitter_m = 0.03: 0.095 m seen) and the robot waited for ever. Consecutive pegs of
-    # one leg are 2 step lengths (0.2 m) apart and the foot's own peg is excluded, so 0.10 m cannot
-    # take a wrong one.
-    capture_m: float = 0.10
+    # search (pegs.jitter_m = 0.03: 0.095 m seen), and 0.10 m too on seed 2 (0.11 m: the front feet
+    # 0.1 m apart in x after a skewed step), and the robot waited for ever. Any peg is a safe
+    # contact and the closest to the target is taken, so a wider search changes nothing where a
+    # peg lies within 0.10 m; reach is checked on its own (reach_frac, joint ranges).
+    capture_m: float = 0.15
     reach_frac: float = 0.95
     transfer_frac: float = 0.8
     tie_m: float = 0.02

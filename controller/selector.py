@@ -6,12 +6,14 @@ region, the Lyapunov ellipsoid {x : xᵀ P x ≤ 1} in the scaled coordinates x 
 its certificate. A network whose certificate is infeasible (or absent) has no certified
 region: the box alone applies, and the controller says so when it loads it.
 
-Both the imitation and the certificate are of one plant: the teacher's model with the support
-feet where the dataset had them (its nominal model, ``r_feet_world``). The CoM may move along the
-support line (the dataset's targets do), but feet placed differently, a support line longer,
-shorter or turned, make another plant that neither covers. So a two-leg phase whose support line
-(foot a → foot b, in the heading frame) differs from the network's by more than
-``max_stance_change_m`` is the teacher's from its start (:func:`stance_change`). Once the error
+Both the imitation and the certificate are of one plant: the teacher's model of the robot the
+dataset was recorded on (its nominal model: ``mass``, and the support feet at ``r_feet_world``).
+The CoM may move along the support line (the dataset's targets do), but feet placed differently
+(a support line longer, shorter or turned) or a different mass (an unknown payload, as the
+controller's payload estimate finds it) make another plant that neither covers. So a two-leg phase
+whose support line (foot a → foot b, in the heading frame) differs from the network's by more
+than ``max_stance_change_m``, or whose estimated mass differs from the network's by more than the
+fraction ``max_mass_change``, is the teacher's from its start (:func:`plant_mismatch`). Once the error
 leaves, the teacher (VBL-QP) takes over for the rest of that two-leg phase (no chattering
 between the two); if the error leaves the box under the teacher too, the caller goes back to
 four legs. Every decision carries a one-line reason for the log.
@@ -82,15 +84,25 @@ def network_may_act(e: np.ndarray, region: CertifiedRegion | None, box: np.ndarr
     return ""
 
 
-def nominal_line(meta: dict) -> np.ndarray | None:
-    """The support line (2,) [m] of a model file's nominal model, in its heading frame (the collect
-    run's; it starts facing +x): foot b − foot a of ``nominal_model.r_feet_world``, or None if the
-    file does not store it."""
-    r = (meta.get("nominal_model") or {}).get("r_feet_world")
-    if r is None:
-        return None
-    r = np.asarray(r, dtype=float).reshape(2, 3)
-    return r[1, :2] - r[0, :2]
+@dataclass(frozen=True)
+class NominalPlant:
+    """A network's plant: its support line (2,) [m] in the dataset's heading frame (the collect
+    run's; it starts facing +x), foot b − foot a of ``nominal_model.r_feet_world``, and its mass
+    [kg]; either None if the model file does not store it."""
+
+    line: np.ndarray | None
+    mass_kg: float | None
+
+    @staticmethod
+    def from_meta(meta: dict) -> NominalPlant:
+        nm = meta.get("nominal_model") or {}
+        r = nm.get("r_feet_world")
+        line = None
+        if r is not None:
+            rr = np.asarray(r, dtype=float).reshape(2, 3)
+            line = rr[1, :2] - rr[0, :2]
+        mass = nm.get("mass")
+        return NominalPlant(line=line, mass_kg=None if mass is None else float(mass))
 
 
 def stance_change(p_support_world: np.ndarray, R_heading: np.ndarray, line: np.ndarray) -> float:
@@ -102,4 +114,22 @@ def stance_change(p_support_world: np.ndarray, R_heading: np.ndarray, line: np.n
     return float(np.hypot(d[0] - line[0], d[1] - line[1]))
 
 
-__all__ = ["CertifiedRegion", "network_may_act", "nominal_line", "outside_box", "stance_change"]
+def plant_mismatch(plant: NominalPlant | None, p_support_world: np.ndarray, R_heading: np.ndarray,
+                   mass_kg: float, max_stance_change_m: float, max_mass_change: float) -> str:
+    """'' if this two-leg phase's plant is the network's, else why not (the stance, then the mass)."""
+    if plant is None:
+        return ""
+    if plant.line is not None:
+        d = stance_change(p_support_world, R_heading, plant.line)
+        if not d <= max_stance_change_m:
+            return (f"support line {d * 1e3:.0f} mm from the network's nominal stance (max "
+                    f"{max_stance_change_m * 1e3:.0f} mm): outside the plant it imitates and was certified on")
+    if plant.mass_kg is not None:
+        dm = mass_kg / plant.mass_kg - 1.0
+        if not abs(dm) <= max_mass_change:
+            return (f"estimated mass {mass_kg:.2f} kg, {dm:+.1%} from the network's {plant.mass_kg:.2f} kg (max "
+                    f"±{max_mass_change:.0%}): outside the plant it imitates and was certified on")
+    return ""
+
+
+__all__ = ["CertifiedRegion", "NominalPlant", "network_may_act", "outside_box", "plant_mismatch", "stance_change"]

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from controller.balance import BalanceConfig, BalanceController
 from controller.robot_model import RobotModel
-from controller.selector import CertifiedRegion, network_may_act, nominal_line, outside_box, stance_change
+from controller.selector import CertifiedRegion, NominalPlant, network_may_act, outside_box, stance_change
 from go2.constants import N_E, SAFETY_BOX
 
 
@@ -69,7 +69,7 @@ def _rot_z(yaw: float) -> np.ndarray:
 @given(st.floats(-np.pi, np.pi), st.floats(-5.0, 5.0), st.floats(-5.0, 5.0), st.floats(-0.1, 0.1), st.floats(-0.1, 0.1))
 def test_stance_change_is_the_line_difference_wherever_the_robot_stands(yaw, x, y, dx, dy) -> None:
     r = np.array([[0.207, -0.152, -0.249], [-0.181, 0.132, -0.249]])  # the shipped rflh's nominal feet
-    line = nominal_line({"nominal_model": {"r_feet_world": r.tolist()}})
+    line = NominalPlant.from_meta({"nominal_model": {"r_feet_world": r.tolist()}}).line
     assert line is not None and np.allclose(line, r[1, :2] - r[0, :2])
     feet = r.copy()
     feet[1, :2] += (dx, dy)  # foot b moved: the line changes by exactly (dx, dy)
@@ -78,22 +78,26 @@ def test_stance_change_is_the_line_difference_wherever_the_robot_stands(yaw, x, 
     assert stance_change(world, R, line) == pytest.approx(np.hypot(dx, dy), abs=1e-9)
 
 
-def test_network_keeps_out_of_a_phase_whose_support_line_is_not_its_own() -> None:
+def test_network_keeps_out_of_a_phase_whose_plant_is_not_its_own() -> None:
     r = np.array([[0.207, -0.152, -0.249], [-0.181, 0.132, -0.249]])
-    line = nominal_line({"nominal_model": {"r_feet_world": r.tolist()}})
-    assert nominal_line({"nominal_model": {}}) is None
-    ctl = BalanceController(BalanceConfig(), RobotModel(), networks={}, regions={"rflh": None}, stances={"rflh": line})
+    plant = NominalPlant.from_meta({"nominal_model": {"r_feet_world": r.tolist(), "mass": 15.2}})
+    assert NominalPlant.from_meta({"nominal_model": {}}) == NominalPlant(line=None, mass_kg=None)
+    ctl = BalanceController(BalanceConfig(), RobotModel(), networks={}, regions={"rflh": None}, plants={"rflh": plant})
     e, R = np.zeros(N_E), np.eye(3)
     near = r.copy()
     near[1, 0] -= 0.04  # 4 cm longer: within the default 5 cm
-    assert ctl._select("rflh", e, near, R) == "" and ctl.mem.selector_why == ""
+    assert ctl._select("rflh", e, near, R, 15.5) == "" and ctl.mem.selector_why == ""  # +2 %: within 3 %
     ctl._reset_selector(None)  # four legs between the phases
     far = r.copy()
     far[1, 0] -= 0.07  # a peg 7 cm off the nominal step
-    why = ctl._select("rflh", e, far, R)
+    why = ctl._select("rflh", e, far, R, 15.2)
     assert why.startswith("teacher for this two-leg phase: support line 70 mm from the network's nominal stance")
-    assert ctl._select("rflh", e, far, R) == "" and ctl.mem.selector_why != ""  # for the whole phase
-    # A pair without a stored line is not checked.
-    assert ctl._select("lfrh", e, far, R) == "" and ctl.mem.selector_why == ""
-    with pytest.raises(Exception, match="max_stance_change_m"):
-        BalanceConfig(max_stance_change_m=0.0)
+    assert ctl._select("rflh", e, far, R, 15.2) == "" and ctl.mem.selector_why != ""  # for the whole phase
+    ctl._reset_selector(None)
+    why = ctl._select("rflh", e, r, R, 16.2)  # an unknown 1 kg payload, as the payload estimate finds it
+    assert why.startswith("teacher for this two-leg phase: estimated mass 16.20 kg, +6.6% from the network's 15.20 kg")
+    # A pair without a stored plant is not checked.
+    assert ctl._select("lfrh", e, far, R, 16.2) == "" and ctl.mem.selector_why == ""
+    for bad in ({"max_stance_change_m": 0.0}, {"max_mass_change": -0.1}):
+        with pytest.raises(Exception, match=next(iter(bad))):
+            BalanceConfig(**bad)
