@@ -172,10 +172,10 @@ def test_choose_foothold_closest_reachable_excluded_and_unreachable() -> None:
     assert p == near  # an excluded (occupied) foothold is skipped
     # The foot's own peg (a step behind) is excluded as occupied; nothing else within capture.
     p, why = gait.choose_foothold(cfg, leg, nominal, (own,), base, np.eye(3), {own.id})
-    assert p is None and "no foothold within 0.1 m" in why
-    far_behind = Peg(2, 0.293 - 0.11, 0.142, 0.0, 0.04)
+    assert p is None and "no foothold within 0.15 m" in why
+    far_behind = Peg(2, 0.293 - 0.16, 0.142, 0.0, 0.04)
     p, why = gait.choose_foothold(cfg, leg, nominal, (far_behind,), base, np.eye(3), set())
-    assert p is None and "no foothold within 0.1 m" in why
+    assert p is None and "no foothold within 0.15 m" in why
     # In capture range but out of the leg's reach at the planned body pose.
     far_cfg = GaitConfig(capture_m=0.6)
     far = Peg(12, 0.75, 0.142, 0.0, 0.04)
