@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+from go2.constants import CONTROL_DT
 from go2.mcaplog import read_messages
 from tools.run import free_tcp_endpoint
 
@@ -72,13 +73,17 @@ def test_killed_controller_is_damped_by_watchdog_and_a_restart_reattaches(tmp_pa
     summary = json.loads((sim_out / "sim_summary.json").read_text())
     assert summary["counters"]["watchdog_events"] >= 1
     assert summary["counters"]["controller_restarts"] >= 1
-    # The killed controller's log is readable up to (about) the kill.
-    n1 = sum(1 for _ in read_messages(c1_out / "run.mcap", ["/lowcmd"]))
-    assert n1 > 500
     # Watchdog engaged within 20 ms of simulated time after the last command.
     truth = [m for _tp, _t, m in read_messages(sim_out / "truth.mcap", ["/sim/truth"])]
     first_damp = next(m for m in truth if m["damping"])
     assert 0.020 - 1e-9 <= first_damp["cmd_age_s"] <= 0.020 + 0.002 + 1e-9, first_damp["cmd_age_s"]
+    # The killed controller's log is readable up to (about) the kill: it may lose what was not yet
+    # on disk, at most one flush interval (0.5 s of log time) plus the deferred backlog (2000
+    # messages, ~140 ticks). Counted against the simulated time of its last command, not wall time
+    # (a loaded machine runs the lockstep slower).
+    ticks_sent = (first_damp["t"] - first_damp["cmd_age_s"]) / CONTROL_DT
+    n1 = sum(1 for _ in read_messages(c1_out / "run.mcap", ["/lowcmd"]))
+    assert ticks_sent > 100 and ticks_sent - 400 <= n1 <= ticks_sent + 2, (n1, ticks_sent)
     # The restarted controller stood the robot back up.
     final = [m for _tp, _t, m in read_messages(sim_out / "truth.mcap", ["/sim/truth"])][-1]
     assert 0.22 <= final["base_pos"][2] <= 0.34, final["base_pos"]
