@@ -6,7 +6,19 @@ import resource
 
 
 def peak_rss_mb() -> float:
-    """Peak resident memory of this process [MiB] (Linux ``ru_maxrss`` is in KiB)."""
+    """Peak resident memory of this process [MiB]: Linux ``VmHWM``, else ``ru_maxrss``.
+
+    Not ``ru_maxrss`` on Linux: at exec the kernel folds the old image's peak into it, and a
+    process started by ``subprocess`` from a large Python parent begins as a fork of that parent:
+    the bench's controller reported the bench process's 166 MB, not its own ~115 MB. ``VmHWM``
+    belongs to the process's own memory map, which exec replaces."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
