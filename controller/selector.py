@@ -12,11 +12,13 @@ The CoM may move along the support line (the dataset's targets do), but feet pla
 (a support line longer, shorter or turned) or a different mass (an unknown payload, as the
 controller's payload estimate finds it) make another plant that neither covers. So a two-leg phase
 whose support line (foot a → foot b, in the heading frame) differs from the network's by more
-than ``max_stance_change_m``, or whose estimated mass differs from the network's by more than the
-fraction ``max_mass_change``, is the teacher's from its start (:func:`plant_mismatch`). Once the error
-leaves, the teacher (VBL-QP) takes over for the rest of that two-leg phase (no chattering
-between the two); if the error leaves the box under the teacher too, the caller goes back to
-four legs. Every decision carries a one-line reason for the log.
+than ``max_stance_change_m``, or whose estimated mass differs from the network's by more than
+the fraction ``max_mass_change``, is the teacher's from its start (:func:`plant_mismatch`).
+
+Once the error leaves the box or the region, the teacher (VBL-QP) takes over for the rest of
+that two-leg phase (no chattering between the two); if the error leaves the box under the
+teacher too, the caller goes back to four legs. Every decision carries a one-line reason for
+the log.
 """
 
 from __future__ import annotations
