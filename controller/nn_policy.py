@@ -234,7 +234,8 @@ def load_model(
         npz = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise ModelError(f"{path}: no such model file") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, EOFError, NotImplementedError, zipfile.BadZipFile) as exc:
+        # NotImplementedError: zipfile's answer to a damaged "version needed to extract" field.
         why = f"{path}: not a readable .npz model file ({type(exc).__name__}: {exc})"
         raise ModelError(why.splitlines()[0]) from None
     try:

@@ -235,6 +235,20 @@ def test_load_model_on_mutated_npz_raises_only_model_error(workdir: Path, model_
     _check_load_model(nn, path)
 
 
+def test_load_model_on_a_zip_version_it_cannot_read(workdir: Path, model_bytes: bytes) -> None:
+    """Found by the fuzz test above: a damaged "version needed to extract" field (6.4) made
+    zipfile raise NotImplementedError from np.load."""
+    nn = _nn_policy()
+    blob = bytearray(model_bytes)
+    cd = blob.find(b"PK\x01\x02")  # the first central directory entry
+    assert cd > 0
+    blob[cd + 6 : cd + 8] = (64).to_bytes(2, "little")
+    path = workdir / "version.npz"
+    path.write_bytes(bytes(blob))
+    with pytest.raises(nn.ModelError, match="not a readable .npz model file"):
+        nn.load_model(path)
+
+
 _arrays = st.sampled_from(["W1", "W2", "W3", "e_scale", "du_scale", "info_json"])
 
 
