@@ -523,8 +523,8 @@ class BalanceController:
         )
         return jc, out
 
-    def _select(self, pair: str, e: np.ndarray, p_support: np.ndarray | None = None,
-                R_heading: np.ndarray | None = None, mass_kg: float | None = None) -> str:
+    def _select(self, pair: str, e: np.ndarray, p_support: np.ndarray, R_heading: np.ndarray,
+                mass_kg: float) -> str:
         """The selector's safety rule (:mod:`controller.selector`) for a network tick: latches the
         teacher for the rest of this two-leg phase when e leaves the box or the certified region,
         or, at the phase's first tick, when its plant is not the network's (support feet
@@ -533,12 +533,11 @@ class BalanceController:
         mem = self.mem
         if mem.selector_pair != pair:
             self._reset_selector(pair)
-            if p_support is not None and R_heading is not None and mass_kg is not None:
-                why = plant_mismatch(self.plants.get(pair), p_support, R_heading, mass_kg,
-                                     self.cfg.max_stance_change_m, self.cfg.max_mass_change)
-                if why:
-                    mem.selector_why = why
-                    return f"teacher for this two-leg phase: {why}"
+            why = plant_mismatch(self.plants.get(pair), p_support, R_heading, mass_kg,
+                                 self.cfg.max_stance_change_m, self.cfg.max_mass_change)
+            if why:
+                mem.selector_why = why
+                return f"teacher for this two-leg phase: {why}"
         if mem.selector_why:
             return ""
         why = network_may_act(e, self.regions.get(pair))

@@ -50,14 +50,15 @@ def test_certified_region_is_the_ellipsoid_in_scaled_coordinates() -> None:
 def test_teacher_takes_over_for_the_rest_of_the_two_leg_phase() -> None:
     ctl = BalanceController(BalanceConfig(), RobotModel(), networks={}, regions={"rflh": None})
     inside, outside = np.zeros(N_E), np.zeros(N_E)
+    feet, R, mass = np.array([[0.2, -0.15, 0.0], [-0.2, 0.15, 0.0]]), np.eye(3), 15.2  # no plant stored: not checked
     outside[10] = 6.0  # body rate beyond ±5 rad/s
-    assert ctl._select("rflh", inside) == "" and ctl.mem.selector_why == ""
-    why = ctl._select("rflh", outside)
+    assert ctl._select("rflh", inside, feet, R, mass) == "" and ctl.mem.selector_why == ""
+    why = ctl._select("rflh", outside, feet, R, mass)
     assert why.startswith("teacher for the rest of this two-leg phase: body rate error")
     # Back inside: still the teacher in this phase, and the decision is not repeated.
-    assert ctl._select("rflh", inside) == "" and ctl.mem.selector_why != ""
+    assert ctl._select("rflh", inside, feet, R, mass) == "" and ctl.mem.selector_why != ""
     # A new two-leg phase (the other pair) lets the network act again.
-    assert ctl._select("lfrh", inside) == "" and ctl.mem.selector_why == ""
+    assert ctl._select("lfrh", inside, feet, R, mass) == "" and ctl.mem.selector_why == ""
 
 
 def _rot_z(yaw: float) -> np.ndarray:
