@@ -76,14 +76,20 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) [rad], |·| <= π, with ``exp_so3(log_so3(R)) == R``."""
-    cos_t = min(1.0, max(-1.0, 0.5 * (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0)))
-    theta = math.acos(cos_t)
+    """Rotation vector (3,) [rad], |·| <= π, with ``exp_so3(log_so3(R)) == R``.
+
+    θ comes from ``atan2(sin θ, cos θ)`` with both parts read off R, not from ``acos`` of the
+    trace alone: near π, θ/(2 sin θ) amplifies an error in θ by ~1/sin²θ, and acos's rounding
+    there (1e-12 at θ = π − 1e-3) became a 3e-9 error in the result.
+    """
+    cos_t = 0.5 * (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0)
     skew = vee(R - R.T)  # = 2 sin(θ) axis
+    two_sin = math.sqrt(float(skew @ skew))
+    theta = math.atan2(0.5 * two_sin, cos_t)
     if theta < _SMALL_ANGLE:
         return 0.5 * (1.0 + theta * theta / 6.0) * skew
     if theta < math.pi - 1e-3:
-        return (theta / (2.0 * math.sin(theta))) * skew
+        return (theta / two_sin) * skew
     # Near π sin θ vanishes: take the axis from the symmetric part, its sign from the skew part.
     q = rot_to_quat(R)
     axis = q[1:]

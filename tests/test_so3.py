@@ -71,6 +71,16 @@ def test_log_near_pi_and_identity() -> None:
             assert abs(np.linalg.norm(log_so3(R)) - angle) < 1e-6
 
 
+def test_log_is_accurate_on_both_sides_of_the_near_pi_branch() -> None:
+    # Regression: θ from acos alone gave a 2.8e-9 error at θ = π − 1e-3 (hypothesis found it).
+    rng = np.random.default_rng(0)
+    for angle in (math.pi - 2e-3, math.pi - 1e-3 - 1e-12, math.pi - 1e-3, math.pi - 1e-3 + 1e-12):
+        for _ in range(2000):
+            axis = rng.uniform(-1.0, 1.0, 3)
+            w = axis / np.linalg.norm(axis) * angle
+            np.testing.assert_allclose(log_so3(exp_so3(w)), w, rtol=0, atol=1e-11)
+
+
 @settings(max_examples=60, deadline=None)
 @given(rotation())
 def test_quat_rot_round_trip(R: np.ndarray) -> None:
