@@ -20,7 +20,8 @@ Per tick (DESIGN.md "The mathematics" and the feasibility findings):
    CoM (A with every loaded foot's force, B with the support feet's columns); P from
    the Riccati equation, solved at once on the first tick and on a support change, and
    otherwise re-solved every ``riccati_every`` ticks one sign-iteration step per tick
-   (:class:`controller.vbl.SignRiccati`: no tick carries a whole solve). Between solves B is
+   (:class:`controller.vbl.SignRiccati`: no tick carries a whole solve), on the teacher's ticks
+   only (a network's tick does not use P). Between solves B is
    rebuilt each tick from J⁻¹R_dᵀ cached at the solve's start (:func:`input_matrix`). Four feet
    use ``q_diag_four`` (stiffer CoM position), two feet ``q_diag`` (the findings' weights).
 5. δf from ``ForceQP.solve`` (or, in two-leg mode with a network for the pair, δu from the
@@ -69,6 +70,7 @@ from controller.vbl import (
     reference_forces,
     vbl_matrices,
 )
+from go2 import gesv
 from go2.constants import CONTROL_DT, E_P, E_V, E_W, F_MAX, F_MIN, GRAVITY, N_E, N_LEGS, N_MOTORS
 from go2.kinematics import KinematicsError, leg_ik
 
@@ -243,6 +245,10 @@ class LtiModel:
     P: np.ndarray
 
 
+#: Leg of each motor row (interface order): ``mask[_LEG_OF_ROW]`` is ``np.repeat(mask, 3)``.
+_LEG_OF_ROW = np.repeat(np.arange(N_LEGS), 3)
+
+
 def yaw_of(R: np.ndarray) -> float:
     """Yaw [rad] of a rotation (heading of the body x axis in the world xy plane)."""
     return math.atan2(float(R[1, 0]), float(R[0, 0]))
@@ -272,7 +278,7 @@ def build_reference(
 def inertia_map(I_com_world: np.ndarray, R_d: np.ndarray) -> np.ndarray:
     """J⁻¹R_dᵀ (3, 3) with J = R_dᵀ I R_d the body-frame composite inertia [1/(kg·m²)]."""
     J_body = R_d.T @ I_com_world @ R_d
-    return np.linalg.solve(J_body, R_d.T)
+    return gesv.solve(J_body, R_d.T)
 
 
 def input_matrix(mass_kg: float, JiRt: np.ndarray, r_feet_world: np.ndarray) -> np.ndarray:
@@ -318,8 +324,12 @@ class BalanceController:
         plants: dict[str, NominalPlant] | None = None,
     ) -> None:
         self.cfg = cfg
-        self._damping = robot.joint_damping.copy()
-        self._frictionloss = robot.joint_frictionloss.copy()
+        # Per-tick constants of the stance-leg command: the model's joint damping and dry friction
+        # times their feed-forward fractions (the products as the formula groups them).
+        self._damping_ff = cfg.damping_comp * robot.joint_damping
+        self._friction_ff = cfg.friction_comp * robot.joint_frictionloss
+        self._kd_stance = np.full(N_MOTORS, cfg.stance_kd)
+        self._f_lo, self._f_hi = np.full(N_LEGS, cfg.f_min), np.full(N_LEGS, cfg.f_max)  # a network's guard
         self.qp = ForceQP(cfg.qp_config())
         self.networks = dict(networks or {})
         self.regions = dict(regions or {})  # per pair: the network's certified region (None: box only)
@@ -427,7 +437,8 @@ class BalanceController:
 
         failure = ""
         selector = leave = ""
-        if int(support.sum()) != 2:
+        n_support = int(np.count_nonzero(support))
+        if n_support != 2:
             self._reset_selector(None)
         riccati_solved = False
         qp_res: QPResult | None = None
@@ -453,28 +464,33 @@ class BalanceController:
                     if ric_fail and mem.P is None:
                         failure = ric_fail
                     self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
+                    cached = False
                 else:
                     # B is built below if the QP runs (a network's tick does not need it), with the
                     # J⁻¹R_dᵀ held before this tick's refresh.
                     B, JiRt = None, self._JiRt
+                    cached = True
+                net = None
+                if mem.P is not None and plan.pair is not None and n_support == 2 and not ramp.any():
+                    net = self.networks.get(plan.pair)  # else four feet, a ramp, or no network: the teacher
+                    if net is not None:
+                        selector = self._select(plan.pair, e, p_contact[support], ref.R_world_base, body.mass_kg)
+                        if mem.selector_why:
+                            net = None  # the teacher, for the rest of this two-leg phase
+                if cached and net is None:
+                    # Only the teacher's ticks refresh P: a network's tick does not use it, and when
+                    # the teacher takes over mid-phase the count since the last solve has run on,
+                    # so its first tick starts a re-solve (P meanwhile from the phase's start).
                     riccati_solved = self._refresh_riccati(body, ref, r, f_ref4[loaded], support, loaded)
                 mem.ticks_since_riccati += 1
                 f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
                 if mem.P is not None:
-                    net = self.networks.get(plan.pair) if plan.pair is not None else None
-                    if net is None or int(support.sum()) != 2 or ramp.any():
-                        net = None  # four feet, a ramp, or no network: the teacher
-                    else:
-                        selector = self._select(plan.pair, e, p_contact[support], ref.R_world_base,  # type: ignore[arg-type]
-                                                body.mass_kg)
-                        if mem.selector_why:
-                            net = None  # the teacher, for the rest of this two-leg phase
                     if net is not None:
                         du = np.asarray(net(e), dtype=float).reshape(2, 3)
                         f_try = np.zeros((N_LEGS, 3))
                         f_try[support] = f_ref + du
                         f_world = guard_forces(
-                            f_try, support, cfg.mu, np.full(N_LEGS, cfg.f_min), np.full(N_LEGS, cfg.f_max)
+                            f_try, support, cfg.mu, self._f_lo, self._f_hi
                         )
                         f_base = np.zeros((N_LEGS, 3))
                         f_base[support] = f_ref
@@ -503,7 +519,7 @@ class BalanceController:
             mem.f_prev = f_world.copy()
             mem.delta_f_prev = delta_f.copy()
         failed = mem.fail_count >= cfg.qp_fail_limit
-        if int(support.sum()) == 2 and source != "nn" and not mem.selector_left:
+        if n_support == 2 and source != "nn" and not mem.selector_left:
             leave = outside_box(e)
             mem.selector_left = bool(leave)
         jc = self._joint_command(plan, ms, f_world, q, dq)
@@ -578,14 +594,14 @@ class BalanceController:
         the lift-off starts with that error. On two feet the bias decays (``int_decay_s``).
         """
         cfg, mem = self.cfg, self.mem
-        if int(support.sum()) == N_LEGS:
+        if np.count_nonzero(support) == N_LEGS:
             mem.f_int = np.clip(
                 mem.f_int - np.asarray(cfg.ki_com) * e[E_P] * CONTROL_DT, -cfg.f_int_max_n, cfg.f_int_max_n
             )
         else:
             mem.f_int = mem.f_int * math.exp(-CONTROL_DT / cfg.int_decay_s)
         fz = f_ref[:, 2]
-        return np.outer(fz / max(float(fz.sum()), 1e-9), mem.f_int)
+        return (fz / max(float(fz.sum()), 1e-9))[:, None] * mem.f_int  # the outer product
 
     # ---- legs -----------------------------------------------------------------------------
     def _joint_command(
@@ -596,21 +612,18 @@ class BalanceController:
         p_des = np.array(q, dtype=float)
         v_des = np.zeros(N_MOTORS)
         kp = np.zeros(N_MOTORS)
-        kd = np.full(N_MOTORS, cfg.stance_kd)
+        kd = self._kd_stance.copy()
         # Feed-forward of the model's own joint friction (stance legs; swing legs are tracked by PD).
-        ff = cfg.damping_comp * self._damping * dq + cfg.friction_comp * self._frictionloss * np.tanh(
-            dq / cfg.friction_vel_rad_s
-        )
+        ff = self._damping_ff * dq + self._friction_ff * np.tanh(dq / cfg.friction_vel_rad_s)
         loaded = plan.support | (plan.load > 0.0)
-        stance_rows = np.repeat(loaded, 3)
-        tau = tau + np.where(stance_rows, ff, 0.0)
+        tau = tau + np.where(loaded[_LEG_OF_ROW], ff, 0.0)
         for sw in plan.swing:
             rows = slice(3 * sw.leg, 3 * sw.leg + 3)
             q_leg = q[rows]
             try:
                 q_t = leg_ik(sw.leg, sw.p_base, q_guess=q_leg)
                 J = ms.J_feet_base[sw.leg]
-                v_t = np.linalg.solve(J, sw.v_base)
+                v_t = gesv.solve(J, sw.v_base)
             except (KinematicsError, np.linalg.LinAlgError):
                 q_t, v_t = q_leg.copy(), np.zeros(3)
             p_des[rows] = q_t

@@ -175,7 +175,7 @@ def stance_torques(ms: ModelState, f_world: np.ndarray) -> np.ndarray:
     if f.shape != (N_LEGS, 3):
         raise RobotModelError(f"f_world: shape {f.shape} is not allowed (needs ({N_LEGS}, 3))")
     f_base = f @ ms.R_world_base  # rows: R_bᵀ f_i
-    tau = np.einsum("kij,ki->kj", ms.J_feet_base, f_base)
+    tau = np.matmul(f_base[:, None, :], ms.J_feet_base)  # (4, 1, 3): row k is (J_kᵀ f_k)ᵀ
     return -tau.reshape(N_MOTORS)
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import scipy.linalg
 
 from controller.so3 import hat, rot_error
+from go2 import gesv
 from go2.constants import E_P, E_R, E_V, E_W, GRAVITY, N_E
 
 
@@ -95,7 +96,7 @@ def reference_forces(
         if dd < 1e-12:
             raise VblError("p_feet_world: the two stance feet coincide (needs distinct feet)")
         s = float(-r_xy[0] @ d) / dd  # CoM projection: 0 at foot 0, 1 at foot 1
-        fz = np.array([(1.0 - s) * weight, s * weight])
+        fz = [(1.0 - s) * weight, s * weight]
     else:
         # Minimum-norm solution of M f = (m g, 0, 0): f = Mᵀ (M Mᵀ)⁻¹ b, a 3×3 solve (runs every tick).
         M = np.vstack([np.ones(n), r_xy[:, 0], r_xy[:, 1]])
@@ -103,15 +104,15 @@ def reference_forces(
         # Collinear feet make G singular; compare its determinant with its scale (feet spread² ~ 0.01 m²).
         if abs(float(np.linalg.det(G))) <= 1e-12 * max(float(np.trace(G)), 1.0) ** 3:
             raise VblError(f"p_feet_world: the {n} stance feet are collinear (needs a support polygon)")
-        fz = M.T @ np.linalg.solve(G, np.array([weight, 0.0, 0.0]))
-    tol = 1e-9 * weight
-    if np.any(fz < -tol):
+        fz = (M.T @ gesv.solve(G, np.array([weight, 0.0, 0.0]))).tolist()
+    # Python floats from here: this runs every tick, and numpy's reductions cost more than the check.
+    if min(fz) < -1e-9 * weight:
         raise VblError(
             f"p_com_world: CoM {np.round(p_com_world, 4).tolist()} is outside the support "
-            f"(vertical forces {np.round(fz, 2).tolist()} N; needs all >= 0)"
+            f"(vertical forces {[round(f, 2) for f in fz]} N; needs all >= 0)"
         )
     f_ref = np.zeros((n, 3))
-    f_ref[:, 2] = np.maximum(fz, 0.0)
+    f_ref[:, 2] = [max(f, 0.0) for f in fz]
     return f_ref
 
 
@@ -139,7 +140,7 @@ def vbl_matrices(
     n = r.shape[0]
     J_body = R_d.T @ inertia_world @ R_d
     try:
-        J_inv = np.linalg.inv(J_body)
+        J_inv = gesv.inv(J_body)
     except np.linalg.LinAlgError:
         raise VblError("inertia_world: singular (needs a positive-definite inertia)") from None
     JiRt = J_inv @ R_d.T
@@ -187,7 +188,7 @@ def riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.nd
     if not np.all(np.isfinite(P)):
         raise VblError("riccati: P is not finite (needs a stabilisable (A, B))")
     P = 0.5 * (P + P.T)
-    K = np.linalg.solve(R, B.T @ P)
+    K = gesv.solve(R, B.T @ P)
     max_re = float(np.max(np.linalg.eigvals(A - B @ K).real))
     if not max_re < 0.0:
         raise VblError(f"riccati: closed loop max Re(eig) = {max_re:.3g} (needs < 0, Hurwitz)")
@@ -211,7 +212,7 @@ class SignRiccati:
                  tol: float = 1e-12, max_iter: int = 60) -> None:
         n = A.shape[0]
         self.A, self.B, self.R = A, B, R
-        G = B @ np.linalg.solve(R, B.T)
+        G = B @ gesv.solve(R, B.T)
         self._Z = np.block([[A, -G], [-Q, -A.T]])
         self._n = n
         self._tol = tol
@@ -228,7 +229,7 @@ class SignRiccati:
             return True
         Z = self._Z
         try:
-            Zi = np.linalg.inv(Z)
+            Zi = gesv.inv(Z)
         except np.linalg.LinAlgError:
             raise VblError("riccati: the Hamiltonian has eigenvalues on the imaginary axis (needs a "
                            "stabilisable, detectable (A, B, Q))") from None
@@ -263,7 +264,7 @@ class SignRiccati:
         if not np.all(np.isfinite(P)):
             raise VblError("riccati: P is not finite (needs a stabilisable (A, B))")
         P = 0.5 * (P + P.T)
-        K = np.linalg.solve(self.R, self.B.T @ P)
+        K = gesv.solve(self.R, self.B.T @ P)
         max_re = float(np.max(np.linalg.eigvals(self.A - self.B @ K).real))
         if not max_re < 0.0:
             raise VblError(f"riccati: closed loop max Re(eig) = {max_re:.3g} (needs < 0, Hurwitz)")

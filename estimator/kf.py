@@ -26,7 +26,7 @@ CoM from this pose and the joint angles with its own model.
 ``update`` (Joseph form). Per tick (2 ms) the wrapper keeps its own work small: for each of the 16
 contact sets H, R, the indices that gather z and the swing-foot re-initialisation are
 precomputed (``_ContactSet``); F, B, Q stay set in the filter for the nominal period; filterpy's
-``inv`` hook calls LAPACK's gesv directly (:func:`_gesv_inverse`); inputs are validated with one
+``inv`` hook calls LAPACK's gesv directly (:func:`go2.gesv.inv`); inputs are validated with one
 finiteness check; small products use ``ndarray.dot``. The arithmetic is that of the plain
 formulation, operation for operation, so results are bit-identical to it.
 Measured on this project's shared 2-core machine on a recorded 30 881-tick balance run: alone
@@ -42,10 +42,10 @@ from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
-from scipy.linalg import lapack
 
 from estimator.config import EstimatorConfig, EstimatorError
 from estimator.filterpy_lean import kalman_filter_class
+from go2 import gesv
 from go2.constants import CONTROL_DT, E_P, E_R, E_V, E_W, GRAVITY, N_E, N_LEGS, N_MOTORS
 
 KalmanFilter = kalman_filter_class()  # filterpy's, without scipy.stats (estimator.filterpy_lean)
@@ -326,25 +326,6 @@ def _read_only(a: np.ndarray) -> np.ndarray:
     return a
 
 
-#: Identities for every possible n_z (gesv copies its right-hand side: overwrite_b=0).
-_EYE = {n: _read_only(np.eye(n)) for n in range(3, 6 * N_LEGS + 1, 3)}
-
-
-def _gesv_inverse(S: np.ndarray) -> np.ndarray:
-    """S⁻¹ for filterpy's ``KalmanFilter.inv`` hook (the innovation covariance, n_z × n_z).
-
-    The algorithm of ``numpy.linalg.inv``, LAPACK's gesv (LU with partial pivoting) solving
-    S X = I, called directly: for the 12 × 12 or 24 × 24 S of this filter numpy's Python wrapper
-    (≈ 5 µs) costs more than the solve. Same values as numpy's (bit for bit on this project's
-    numpy/scipy wheels, checked over recorded runs), returned in Fortran order. Raises
-    ``numpy.linalg.LinAlgError`` for a singular S, as numpy does.
-    """
-    _, _, S_inv, info = lapack.dgesv(S, _EYE[S.shape[0]])
-    if info != 0:
-        raise np.linalg.LinAlgError("Singular matrix")
-    return S_inv
-
-
 def _transition(dt: float, cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """F (18, 18), B (18, 3) and Q (18, 18) for period dt [s]; Q's foot blocks are the stance value."""
     F = np.eye(N_X)
@@ -380,7 +361,7 @@ class LegKalmanEstimator:
         # F, B, Q of the nominal period live in the filter; predict() uses them unless told otherwise.
         self._kf = KalmanFilter(dim_x=N_X, dim_z=3, dim_u=3)
         self._kf.F, self._kf.B, self._kf.Q = _transition(self.dt, cfg)
-        self._kf.inv = _gesv_inverse
+        self._kf.inv = gesv.inv
         self._contact_sets = tuple(_contact_set(mask, cfg) for mask in range(1 << N_LEGS))
         self._contact_mask = 0  # contact flags as bits: bit i = foot i in stance
         self._t: float | None = None

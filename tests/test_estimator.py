@@ -477,15 +477,19 @@ def test_inputs_of_other_types_and_bad_shapes():
 
 
 def test_gesv_inverse_is_numpys_inverse():
-    from estimator.kf import _gesv_inverse
+    from go2 import gesv
 
     rng = np.random.default_rng(15)
     for n in (6, 12, 24):
         A = rng.standard_normal((n, n))
         S = A @ A.T + n * np.eye(n)
-        np.testing.assert_allclose(_gesv_inverse(S), np.linalg.inv(S), rtol=1e-13, atol=1e-16)
-    with pytest.raises(np.linalg.LinAlgError):
-        _gesv_inverse(np.zeros((12, 12)))
+        np.testing.assert_array_equal(gesv.inv(S), np.linalg.inv(S))
+        b = rng.standard_normal(n)
+        np.testing.assert_array_equal(gesv.solve(S, b), np.linalg.solve(S, b))
+        np.testing.assert_array_equal(gesv.solve(A, S[:, :3]), np.linalg.solve(A, S[:, :3]))
+    for f in (gesv.inv, lambda M: gesv.solve(M, np.ones(12))):
+        with pytest.raises(np.linalg.LinAlgError):
+            f(np.zeros((12, 12)))
 
 
 def test_update_time():
