@@ -21,7 +21,8 @@ Per tick (DESIGN.md "The mathematics" and the feasibility findings):
    the Riccati equation, solved at once on the first tick and on a support change, and
    otherwise re-solved every ``riccati_every`` ticks one sign-iteration step per tick
    (:class:`controller.vbl.SignRiccati`: no tick carries a whole solve), on the teacher's ticks
-   only (a network's tick does not use P). Between solves B is
+   only: a network's tick does not use P, and when the teacher takes over from a network P is
+   solved at once from that tick's model. Between solves B is
    rebuilt each tick from J⁻¹R_dᵀ cached at the solve's start (:func:`input_matrix`). Four feet
    use ``q_diag_four`` (stiffer CoM position), two feet ``q_diag`` (the findings' weights).
 5. δf from ``ForceQP.solve`` (or, in two-leg mode with a network for the pair, δu from the
@@ -177,6 +178,7 @@ class BalanceMemory:
     P: np.ndarray | None = None
     P_support: tuple[bool, ...] | None = None
     ticks_since_riccati: int = 0
+    P_behind: bool = False  # a network has acted since P was last solved (P is not refreshed then)
     f_prev: np.ndarray = field(default_factory=lambda: np.zeros((N_LEGS, 3)))
     delta_f_prev: np.ndarray = field(default_factory=lambda: np.zeros((N_LEGS, 3)))
     fail_count: int = 0
@@ -288,9 +290,9 @@ def input_matrix(mass_kg: float, JiRt: np.ndarray, r_feet_world: np.ndarray) -> 
     """
     n = r_feet_world.shape[0]
     B = np.zeros((N_E, 3 * n))
+    B[E_V] = np.tile(np.eye(3) / mass_kg, n)
     for i in range(n):
         c = 3 * i
-        B[E_V, c : c + 3] = np.eye(3) / mass_kg
         B[E_W, c : c + 3] = JiRt @ hat(r_feet_world[i])
     return B
 
@@ -384,6 +386,7 @@ class BalanceController:
         except VblError as exc:
             return str(exc)
         mem.P_support = tuple(bool(x) for x in support)
+        mem.P_behind = False
         return ""
 
     def _refresh_riccati(self, body: BodyEstimate, ref: Reference, r: np.ndarray, f_loaded: np.ndarray,
@@ -456,7 +459,19 @@ class BalanceController:
                 # Riccati solve; B every tick, from J⁻¹R_dᵀ cached with P (the inertia changes slowly).
                 r = p_contact[loaded] - body.p_com_world
                 key = tuple(bool(x) for x in support)
-                if mem.P is None or key != mem.P_support:
+                net = None
+                if plan.pair is not None and n_support == 2 and not ramp.any():
+                    net = self.networks.get(plan.pair)  # else four feet, a ramp, or no network: the teacher
+                    if net is not None:
+                        selector = self._select(plan.pair, e, p_contact[support], ref.R_world_base, body.mass_kg)
+                        if mem.selector_why:
+                            net = None  # the teacher, for the rest of this two-leg phase
+                # B is built below if the QP runs (a network's tick does not need it), with the
+                # J⁻¹R_dᵀ held before this tick's refresh.
+                B, JiRt = None, self._JiRt
+                if mem.P is None or key != mem.P_support or (net is None and mem.P_behind):
+                    # A whole solve now: the first tick, a support change, or the teacher taking
+                    # over from a network (P was not refreshed while the network acted).
                     A, B_all = vbl_matrices(body.mass_kg, body.I_com_world, ref.R_world_base, r, f_ref4[loaded])
                     B = B_all[:, np.repeat(support[loaded], 3)]
                     ric_fail = self._solve_riccati(A, B, support)
@@ -464,24 +479,10 @@ class BalanceController:
                     if ric_fail and mem.P is None:
                         failure = ric_fail
                     self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
-                    cached = False
-                else:
-                    # B is built below if the QP runs (a network's tick does not need it), with the
-                    # J⁻¹R_dᵀ held before this tick's refresh.
-                    B, JiRt = None, self._JiRt
-                    cached = True
-                net = None
-                if mem.P is not None and plan.pair is not None and n_support == 2 and not ramp.any():
-                    net = self.networks.get(plan.pair)  # else four feet, a ramp, or no network: the teacher
-                    if net is not None:
-                        selector = self._select(plan.pair, e, p_contact[support], ref.R_world_base, body.mass_kg)
-                        if mem.selector_why:
-                            net = None  # the teacher, for the rest of this two-leg phase
-                if cached and net is None:
-                    # Only the teacher's ticks refresh P: a network's tick does not use it, and when
-                    # the teacher takes over mid-phase the count since the last solve has run on,
-                    # so its first tick starts a re-solve (P meanwhile from the phase's start).
+                elif net is None:
                     riccati_solved = self._refresh_riccati(body, ref, r, f_ref4[loaded], support, loaded)
+                else:
+                    mem.P_behind = True  # only the teacher's ticks refresh P: a network's do not use it
                 mem.ticks_since_riccati += 1
                 f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
                 if mem.P is not None:

@@ -99,10 +99,14 @@ def reference_forces(
         fz = [(1.0 - s) * weight, s * weight]
     else:
         # Minimum-norm solution of M f = (m g, 0, 0): f = Mᵀ (M Mᵀ)⁻¹ b, a 3×3 solve (runs every tick).
-        M = np.vstack([np.ones(n), r_xy[:, 0], r_xy[:, 1]])
+        M = np.empty((3, n))
+        M[0] = 1.0
+        M[1:] = r_xy.T
         G = M @ M.T
         # Collinear feet make G singular; compare its determinant with its scale (feet spread² ~ 0.01 m²).
-        if abs(float(np.linalg.det(G))) <= 1e-12 * max(float(np.trace(G)), 1.0) ** 3:
+        (g00, g01, g02), (g10, g11, g12), (g20, g21, g22) = G.tolist()
+        det = g00 * (g11 * g22 - g12 * g21) - g01 * (g10 * g22 - g12 * g20) + g02 * (g10 * g21 - g11 * g20)
+        if abs(det) <= 1e-12 * max(g00 + g11 + g22, 1.0) ** 3:
             raise VblError(f"p_feet_world: the {n} stance feet are collinear (needs a support polygon)")
         fz = (M.T @ gesv.solve(G, np.array([weight, 0.0, 0.0]))).tolist()
     # Python floats from here: this runs every tick, and numpy's reductions cost more than the check.

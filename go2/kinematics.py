@@ -57,11 +57,6 @@ def _check_leg(leg: int) -> None:
         raise KinematicsError(f"leg: {leg!r} is not allowed (0..3 = FR, FL, RR, RL)")
 
 
-def _angles(q: np.ndarray) -> list[float]:
-    """The joint angles as Python floats (one conversion instead of 12 indexings)."""
-    return np.asarray(q, dtype=float).tolist()
-
-
 def _leg_into(leg: int, q0: float, q1: float, q2: float, pos: list[float] | None, jac: list[float] | None) -> None:
     """Append one leg's foot centre [m] (3 values) to ``pos`` and its foot Jacobian [m/rad]
     (9 values, row-major 3×3, columns hip, thigh, calf) to ``jac``; ``None`` skips either.
@@ -107,22 +102,38 @@ def foot_jacobian_base(leg: int, q_leg: np.ndarray) -> np.ndarray:
     return np.array(jac).reshape(3, 3)
 
 
+#: The last evaluation of the four legs: (q bytes, positions, Jacobians), both read-only. One
+#: control tick asks for the same q's feet three times (the estimator's positions and Jacobians,
+#: the controller's model), and each evaluation costs ~15 µs of Python trig.
+_LAST: list = [b"", None, None]
+
+
+def _feet_eval(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (4, 3) and Jacobians (4, 3, 3) of the 12 angles q, read-only (memo of the last q)."""
+    qa = np.asarray(q, dtype=float)
+    key = qa.tobytes()
+    if key == _LAST[0]:
+        return _LAST[1], _LAST[2]
+    v = qa.tolist()
+    pos: list[float] = []
+    jac: list[float] = []
+    for leg in range(4):
+        _leg_into(leg, v[3 * leg], v[3 * leg + 1], v[3 * leg + 2], pos, jac)
+    p, J = np.array(pos).reshape(4, 3), np.array(jac).reshape(4, 3, 3)
+    p.flags.writeable = False
+    J.flags.writeable = False
+    _LAST[:] = [key, p, J]
+    return p, J
+
+
 def feet_positions_base(q: np.ndarray) -> np.ndarray:
     """All four foot centres in the base frame [m], (4, 3), from the 12 joint angles (interface order)."""
-    v = _angles(q)
-    pos: list[float] = []
-    for leg in range(4):
-        _leg_into(leg, v[3 * leg], v[3 * leg + 1], v[3 * leg + 2], pos, None)
-    return np.array(pos).reshape(4, 3)
+    return _feet_eval(q)[0].copy()
 
 
 def feet_jacobians_base(q: np.ndarray) -> np.ndarray:
     """All four foot Jacobians in the base frame [m/rad], (4, 3, 3)."""
-    v = _angles(q)
-    jac: list[float] = []
-    for leg in range(4):
-        _leg_into(leg, v[3 * leg], v[3 * leg + 1], v[3 * leg + 2], None, jac)
-    return np.array(jac).reshape(4, 3, 3)
+    return _feet_eval(q)[1].copy()
 
 
 def feet_kinematics_base(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,12 +141,8 @@ def feet_kinematics_base(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     The same values as the two separate calls; (4, 3) [m] and (4, 3, 3) [m/rad], fresh arrays.
     """
-    v = _angles(q)
-    pos: list[float] = []
-    jac: list[float] = []
-    for leg in range(4):
-        _leg_into(leg, v[3 * leg], v[3 * leg + 1], v[3 * leg + 2], pos, jac)
-    return np.array(pos).reshape(4, 3), np.array(jac).reshape(4, 3, 3)
+    p, J = _feet_eval(q)
+    return p.copy(), J.copy()
 
 
 def _wrap_into_range(angle: float, lo: float, hi: float, guess: float) -> float | None:

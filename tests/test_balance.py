@@ -325,6 +325,25 @@ def test_network_hook_gives_two_leg_forces_through_the_guard() -> None:
     assert abs(out.f_world[sup][1, 0]) <= 0.6 / np.sqrt(2) * out.f_world[sup][1, 2] + 1e-9
 
 
+def test_teacher_taking_over_from_a_network_solves_P_at_once() -> None:
+    # A network's ticks do not refresh P; the teacher's first tick after them solves it whole.
+    rm, ms, body = _home_state()
+    teacher = BalanceController(BalanceConfig(), rm, networks={"lfrh": lambda e: np.zeros(6)})
+    cfg = ScheduleConfig(pairs=("lfrh",))
+    s = replace(initial_state(0.0), phase=Phase.HOLD, t0=0.0, pair_index=0,
+                com_anchor_xy=ms.p_com_world[:2].copy(), lift_base=ms.p_feet_base.copy(),
+                up_base=np.array([0.0, 0.0, 1.0]))
+    ev = replace(_events(0.5, com_xy=ms.p_com_world[:2], feet=ms.p_contact_world), p_feet_base=ms.p_feet_base)
+    p = plan(cfg, s, ev)
+    for _ in range(BalanceConfig().riccati_every + 5):
+        _, out = teacher.tick(p, ms, body, HOME_Q, np.zeros(N_MOTORS))
+        assert out.source == "nn"
+    assert teacher.mem.P_behind and teacher.mem.riccati_job is None
+    teacher.mem.selector_why = "test: the teacher for the rest of the phase"
+    _, out = teacher.tick(p, ms, body, HOME_Q, np.zeros(N_MOTORS))
+    assert out.source == "qp" and out.riccati_solved and not teacher.mem.P_behind
+
+
 def test_balance_config_refuses_bad_values() -> None:
     with pytest.raises(BalanceError, match="q_diag"):
         BalanceConfig(q_diag=(1.0,) * 11)
