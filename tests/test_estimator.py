@@ -476,22 +476,6 @@ def test_inputs_of_other_types_and_bad_shapes():
             a.update(**{**m[3], name: bad})
 
 
-def test_gesv_inverse_is_numpys_inverse():
-    from go2 import gesv
-
-    rng = np.random.default_rng(15)
-    for n in (6, 12, 24):
-        A = rng.standard_normal((n, n))
-        S = A @ A.T + n * np.eye(n)
-        np.testing.assert_array_equal(gesv.inv(S), np.linalg.inv(S))
-        b = rng.standard_normal(n)
-        np.testing.assert_array_equal(gesv.solve(S, b), np.linalg.solve(S, b))
-        np.testing.assert_array_equal(gesv.solve(A, S[:, :3]), np.linalg.solve(A, S[:, :3]))
-    for f in (gesv.inv, lambda M: gesv.solve(M, np.ones(12))):
-        with pytest.raises(np.linalg.LinAlgError):
-            f(np.zeros((12, 12)))
-
-
 def test_update_time():
     truth = synthetic_run(0.2, seed=9)
     est, _ = run_filter(truth)

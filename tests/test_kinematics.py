@@ -146,6 +146,25 @@ def test_feet_kinematics_is_positions_and_jacobians_bit_for_bit():
     np.testing.assert_array_equal(feet_positions_base(list(HOME_Q)), feet_positions_base(HOME_Q))
 
 
+def test_feet_memo_hands_out_fresh_arrays_and_follows_q():
+    # The last evaluation is memoised (one tick asks three times for the same q): a caller that
+    # changes its result must not change the next caller's, and a new q must be evaluated anew.
+    rng = np.random.default_rng(5)
+    q1, q2 = _random_q(rng), _random_q(rng)
+    ref1 = np.array([foot_position_base(leg, q1[3 * leg : 3 * leg + 3]) for leg in range(4)])
+    p = feet_positions_base(q1)
+    p += 1.0
+    J = feet_jacobians_base(q1)
+    J[:] = 0.0
+    np.testing.assert_array_equal(feet_positions_base(q1), ref1)
+    assert np.any(feet_kinematics_base(q1)[1] != 0.0)
+    q_buf = q1.copy()
+    feet_positions_base(q_buf)
+    q_buf[:] = q2  # the same array, new values
+    ref2 = np.array([foot_position_base(leg, q2[3 * leg : 3 * leg + 3]) for leg in range(4)])
+    np.testing.assert_array_equal(feet_positions_base(q_buf), ref2)
+
+
 def _wrap_reference(angle: float, lo: float, hi: float, guess: float) -> float | None:
     """The range wrap without its fast path: search the three candidates."""
     best = None

@@ -159,7 +159,7 @@ def _stack_run(policy: str, clock: str, hold_s: float, out: Path) -> dict[str, A
         [f"gait.settle_s={settle}", f"gait.hold_s={hold_s}", "gait.pairs=[rflh]", "pushes=[]"],
     )
     duration = 2.0 + settle + 4.0 + hold_s
-    rep, rc = launch(RunOptions(scenario=sc, policy=policy, clock=clock, duration_s=duration, out_dir=out))
+    rep, rc = launch(RunOptions(scenario=sc, policy=policy, clock=clock, duration_s=duration, out_dir=out, plots=False))
     sim_sum = json.loads((out / "sim_summary.json").read_text())
     ctl_sum = json.loads((out / "controller_summary.json").read_text())
     return {"report": rep, "rc": rc, "sim": sim_sum, "ctl": ctl_sum}
@@ -242,6 +242,7 @@ def _collect(tmp: Path, seconds: float, settle_s: float | None = None) -> Path:
         str(seconds),
         "--out",
         str(out),
+        "--no-plots",
     ]
     if settle_s is not None:
         cmd += ["--set", f"gait.settle_s={settle_s}"]
@@ -335,6 +336,7 @@ def bench_steps(cfg: BenchConfig, log: Path) -> dict[str, Any]:
 
 def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
     """One ADMM macro-iteration and one certificate on a fixed small dataset."""
+    from controller.nn_policy import TanhPolicy, load_model
     from trainer.admm import AdmmConfig, admm_train
     from trainer.certificate import solve_certificate
     from trainer.dataset import load_dataset
@@ -343,12 +345,29 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
     ds = load_dataset([log], "rflh")
     n = min(2000, len(ds.x_train))
     x, y = ds.x_train[:n], ds.y_train[:n]
-    w, _hist = pretrain(x, y, PretrainConfig(epochs=cfg.pretrain_epochs, patience=10))
     k = cfg.admm_iters
     acfg = AdmmConfig(epochs=10, max_iter=k, min_iter=k, vbar_scale=0.125, final_certificate=False)
-    res = admm_train(
-        ds.nominal.A_d, ds.nominal.B_d, x, y, ds.x_val, ds.y_val, w, acfg, e_scale=ds.e_scale, du_scale=ds.du_scale
-    )
+    shipped = SHIPPED_MODELS / "rflh.npz"
+    if cfg.quick and shipped.is_file():
+        # Quick (CI): the macro-iteration starts from the shipped rflh network on its own nominal
+        # model, a certified point, so the initial (Q, L) step starts from a solved certificate SDP
+        # instead of a few-epoch pre-trained network's (two to three times as many solves). The
+        # samples are rescaled to that network's output scale; the macro-iteration is the same work.
+        start, _c, meta = load_model(shipped)
+        nm = meta["nominal_model"]
+        A_d, B_d = np.asarray(nm["A_d"]).reshape(12, 12), np.asarray(nm["B_d"]).reshape(12, 6)
+        w = (start.W1, start.W2, start.W3)
+        e_scale, du_scale = start.e_scale, start.du_scale
+        y, y_val = y * (ds.du_scale / du_scale), ds.y_val * (ds.du_scale / du_scale)
+        x_val = ds.x_val * (ds.e_scale / e_scale)
+        x = x * (ds.e_scale / e_scale)
+        start_note = f"from the shipped network {shipped.name} (quick)"
+    else:
+        w, _hist = pretrain(x, y, PretrainConfig(epochs=cfg.pretrain_epochs, patience=10))
+        A_d, B_d, x_val, y_val = ds.nominal.A_d, ds.nominal.B_d, ds.x_val, ds.y_val
+        e_scale, du_scale = ds.e_scale, ds.du_scale
+        start_note = f"{cfg.pretrain_epochs} pre-training epochs"
+    res = admm_train(A_d, B_d, x, y, x_val, y_val, w, acfg, e_scale=e_scale, du_scale=du_scale)
     per_iter = [float(row["seconds"]) for row in res.log]
     sdp = ", ".join(
         f"{row['status']} ({row['solver']}, {row.get('sdp_solves', 1)} solve(s), {row['sdp_seconds']:.1f} s)"
@@ -356,9 +375,6 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
     )
     # certify_s: the certificate of the shipped rflh network (the one a user re-derives), at the v-bar
     # scale grid that `ultraslow certify` settles on for it, so the figure is one real SDP search.
-    from controller.nn_policy import TanhPolicy, load_model
-
-    shipped = SHIPPED_MODELS / "rflh.npz"
     if shipped.is_file():
         pol, _c, meta = load_model(shipped)
         nm = meta["nominal_model"]
@@ -375,7 +391,7 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
         "phase2_macro_iter_s": float(np.median(per_iter)) if per_iter else float("nan"),
         "certify_s": certify_s,
         "_trainer": {
-            "how": f"{n} samples of a teacher collect log, {cfg.pretrain_epochs} pre-training epochs, 10 Adam epochs "
+            "how": f"{n} samples of a teacher collect log, start: {start_note}, 10 Adam epochs "
             f"per macro-iteration, {k} macro-iteration(s) "
             f"(median of their seconds, Adam + (Q, L) SDP; SDP steps: {sdp}; the initial (Q, L) step, not counted, "
             f"{res.init.get('seconds', float('nan')):.1f} s); certify = solve_certificate of {what} over v-bar "

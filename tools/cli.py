@@ -370,6 +370,9 @@ def collect(
     ] = 0.20,
     segment: Annotated[float, typer.Option("--segment", help="Time each CoM target is held [s].")] = 3.0,
     ramp: Annotated[float, typer.Option("--ramp", help="0: step to each new target; else its ramp time [s].")] = 0.0,
+    plots: Annotated[
+        bool, typer.Option("--plots/--no-plots", help="Draw the run report's PNG plots (the dataset is the same).")
+    ] = True,
     set_: SetOpt = None,
     json_: JsonOpt = False,
 ) -> None:
@@ -407,7 +410,7 @@ def collect(
     )
     report, rc = launch(
         RunOptions(scenario=sc, policy="vbl", clock=clock, duration_s=total, out_dir=out_dir,
-                   extra_controller_args=args),
+                   extra_controller_args=args, plots=plots),
         echo=None if json_ else typer.echo,
     )
     summary_file = out_dir / "controller_summary.json"

@@ -37,6 +37,7 @@ class RunOptions:
     can_channel: str | None = None
     extra_controller_args: tuple[str, ...] = ()
     lockstep_timeout_s: float | None = None  # [s wall] sim's --lockstep-timeout; None: the sim's default
+    plots: bool = True  # the report's PNG plots (a benchmark run needs only its figures)
 
 
 def free_tcp_endpoint() -> str:
@@ -144,7 +145,7 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
         "controller": {"exit": describe_exit(ctl_p.returncode), "returncode": ctl_p.returncode},
     }
     (out / "processes.json").write_text(json.dumps(processes, indent=2))
-    report = build_report(out, policy=opts.policy, launcher_wall_s=wall)
+    report = build_report(out, policy=opts.policy, launcher_wall_s=wall, plots=opts.plots)
     report["processes"] = processes
     (out / "report.json").write_text(json.dumps(report, indent=2))
     rc = 0
