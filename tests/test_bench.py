@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 KEYS = [
     "sim_rtf",
@@ -49,3 +51,21 @@ def test_quick_bench_prints_every_key() -> None:
     assert out["quick"] is True
     # Every figure says how it was measured.
     assert any(k.startswith("_") and "how" in v for k, v in out.items() if isinstance(v, dict))
+
+
+def test_full_bench_steps_run_on_a_collect_logs_recorded_inputs(tmp_path: Path) -> None:
+    # The full bench's data path (CI's quick bench uses synthetic inputs instead).
+    from test_pipeline import write_go2_log
+
+    from tools.bench import SHIPPED_MODELS, BenchConfig, bench_steps, recorded_data, synthetic_data
+
+    cfg = BenchConfig(quick=True)
+    log = write_go2_log(tmp_path / "run.mcap", "rflh", n_segments=3, n_per_segment=200, box_fraction=0.002)
+    data = recorded_data(cfg, log)
+    assert data.pair == "rflh" and len(data.inputs) == cfg.step_n and data.start is None
+    assert data.x.shape[1] == 12 and data.y.shape[1] == 6 and len(data.x) == len(data.y)
+    out = bench_steps(cfg, data)
+    assert out["nn_step_us"] > 0 and out["vbl_qp_step_us"] > 0 and "recorded" in out["_steps"]["how"]
+    syn = synthetic_data(cfg, SHIPPED_MODELS / "rflh.npz")
+    # Synthetic targets in network coordinates are of the recorded data's order (|y| ~ 1).
+    assert 0.1 < float(np.median(np.abs(syn.y))) < 10.0 and syn.start is not None

@@ -252,13 +252,34 @@ def _collect(tmp: Path, seconds: float, settle_s: float | None = None) -> Path:
     return out / "run.mcap"
 
 
-def bench_steps(cfg: BenchConfig, log: Path) -> dict[str, Any]:
-    """Network step vs the teacher's full optimal step on the same recorded inputs (in process)."""
-    from controller.force_qp import ForceQP, ForceQPConfig
-    from controller.nn_policy import TanhPolicy, load_model
-    from controller.vbl import lqr_weights, riccati, vbl_matrices
-    from go2.constants import PAIRS, leg_index
+@dataclass(frozen=True)
+class BenchData:
+    """What the step and trainer benchmarks run on (:func:`recorded_data`, :func:`synthetic_data`).
+
+    inputs: two-leg inputs (e (12,), mass [kg], inertia (3, 3) [kg m²], r (2, 3) [m], u_d (2, 3)
+    [N]) of the step benchmark; x, y, x_val, y_val: training samples in network coordinates
+    (x = e / e_scale, y = δu / du_scale); A_d, B_d: the nominal model; start: ADMM start weights
+    (None: pre-train on x, y); what: where it all comes from.
+    """
+
+    pair: str
+    inputs: list[tuple[np.ndarray, float, np.ndarray, np.ndarray, np.ndarray]]
+    x: np.ndarray
+    y: np.ndarray
+    x_val: np.ndarray
+    y_val: np.ndarray
+    A_d: np.ndarray
+    B_d: np.ndarray
+    e_scale: np.ndarray
+    du_scale: np.ndarray
+    start: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    what: str
+
+
+def recorded_data(cfg: BenchConfig, log: Path) -> BenchData:
+    """The full bench's data: a teacher collect log (recorded inputs, its dataset, pre-training)."""
     from go2.mcaplog import read_topics
+    from trainer.dataset import load_dataset
 
     logs = read_topics(log, ["/dataset/model", "/dataset/sample"])
     models = {m["segment"]: m for _, m in logs["/dataset/model"]}
@@ -267,7 +288,64 @@ def bench_steps(cfg: BenchConfig, log: Path) -> dict[str, Any]:
         raise RuntimeError(f"bench: {log} holds no dataset samples")
     rng = np.random.default_rng(0)
     pick = [samples[i] for i in rng.integers(0, len(samples), cfg.step_n)]
+    inputs = []
+    for smp in pick:
+        m = models[smp["segment"]]
+        inputs.append((
+            np.asarray(smp["e"]), float(m["mass"]), np.asarray(m["inertia"]).reshape(3, 3),
+            np.asarray(m["r"]).reshape(2, 3), np.asarray(m["u_d"]).reshape(2, 3),
+        ))
     pair = pick[0]["pair"]
+    ds = load_dataset([log], pair)
+    n = min(2000, len(ds.x_train))
+    return BenchData(
+        pair=pair, inputs=inputs, x=ds.x_train[:n], y=ds.y_train[:n], x_val=ds.x_val, y_val=ds.y_val,
+        A_d=ds.nominal.A_d, B_d=ds.nominal.B_d, e_scale=ds.e_scale, du_scale=ds.du_scale, start=None,
+        what=f"recorded two-leg inputs and {n} dataset samples of a teacher collect log ({pair})",
+    )
+
+
+def synthetic_data(cfg: BenchConfig, model_file: Path, n_train: int = 2000, n_val: int = 300) -> BenchData:
+    """The quick bench's data, without a collect run: the shipped network's nominal plant (its
+    model file's ``nominal_model``), errors drawn uniformly within 0.3 % of the Table I box (recorded
+    two-leg errors: 99th percentiles 0.06-0.8 % of it), and as
+    targets the teacher's unconstrained two-foot answer δu = −R⁻¹BᵀP e (continuous Riccati on
+    that plant, the teacher's weights); the ADMM starts from the shipped weights. The timed work
+    (Riccati, QP, forward pass, Adam, the SDPs) is the full bench's; only its inputs differ."""
+    from controller.nn_policy import load_model
+    from controller.vbl import lqr_weights, riccati
+    from go2.constants import SAFETY_BOX
+
+    net, _c, meta = load_model(model_file)
+    nm = meta["nominal_model"]
+    mass, inertia = float(nm["mass"]), np.asarray(nm["inertia"], dtype=float).reshape(3, 3)
+    r, u_d = np.asarray(nm["r_feet_world"], dtype=float).reshape(2, 3), np.asarray(nm["u_d"], dtype=float).reshape(2, 3)
+    A, B = np.asarray(nm["A"], dtype=float).reshape(12, 12), np.asarray(nm["B"], dtype=float).reshape(12, 6)
+    Q, R = lqr_weights(2)
+    K = np.linalg.solve(R, B.T @ riccati(A, B, Q, R))
+    rng = np.random.default_rng(0)
+    e = rng.uniform(-0.003, 0.003, (max(cfg.step_n, n_train) + n_val, 12)) * SAFETY_BOX
+    y_all = -(e @ K.T) / net.du_scale
+    x_all = e / net.e_scale
+    return BenchData(
+        pair=str(meta["pair"]),
+        inputs=[(e[i], mass, inertia, r, u_d) for i in range(cfg.step_n)],
+        x=x_all[:n_train], y=y_all[:n_train], x_val=x_all[-n_val:], y_val=y_all[-n_val:],
+        A_d=np.asarray(nm["A_d"], dtype=float).reshape(12, 12), B_d=np.asarray(nm["B_d"], dtype=float).reshape(12, 6),
+        e_scale=net.e_scale, du_scale=net.du_scale, start=(net.W1, net.W2, net.W3),
+        what=f"synthetic (quick): the nominal plant of {model_file.name}, e uniform within 0.3 % of the Table I box, "
+        f"targets the teacher's unconstrained LQR answer; {n_train} samples, ADMM from the shipped weights",
+    )
+
+
+def bench_steps(cfg: BenchConfig, data: BenchData) -> dict[str, Any]:
+    """Network step vs the teacher's full optimal step on the same inputs (in process)."""
+    from controller.force_qp import ForceQP, ForceQPConfig
+    from controller.nn_policy import TanhPolicy, load_model
+    from controller.vbl import lqr_weights, riccati, vbl_matrices
+    from go2.constants import PAIRS, leg_index
+
+    pair, inputs = data.pair, data.inputs
     stance = np.zeros(4, dtype=bool)
     for leg in PAIRS[pair]:
         stance[leg_index(leg)] = True
@@ -281,18 +359,6 @@ def bench_steps(cfg: BenchConfig, log: Path) -> dict[str, Any]:
         net_note = "random weights (no shipped network yet; timing does not depend on the weights)"
     Q, R = lqr_weights(2)
     qp = ForceQP(ForceQPConfig())
-    inputs = []
-    for smp in pick:
-        m = models[smp["segment"]]
-        inputs.append(
-            (
-                np.asarray(smp["e"]),
-                float(m["mass"]),
-                np.asarray(m["inertia"]).reshape(3, 3),
-                np.asarray(m["r"]).reshape(2, 3),
-                np.asarray(m["u_d"]).reshape(2, 3),
-            )
-        )
     eye = np.eye(3)
     cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -303,7 +369,7 @@ def bench_steps(cfg: BenchConfig, log: Path) -> dict[str, Any]:
         res = qp.solve(e, P, B, u_d, stance)
         cache[i % len(inputs)] = (P, B)
         if not res.ok:
-            raise RuntimeError(f"bench: teacher QP failed on a recorded input: {res.status}")
+            raise RuntimeError(f"bench: teacher QP failed on a benchmark input: {res.status}")
 
     def cached(i: int) -> None:
         e, _m, _I, _r, u_d = inputs[i % len(inputs)]
@@ -325,8 +391,8 @@ def bench_steps(cfg: BenchConfig, log: Path) -> dict[str, Any]:
     out["nn_vs_qp_speedup"] = out["vbl_qp_step_us"] / out["nn_step_us"]
     out["nn_vs_qp_cached_speedup"] = out["vbl_qp_cached_step_us"] / out["nn_step_us"]
     out["_steps"] = {
-        "how": f"in process, one thread, {n} recorded two-leg inputs ({pair}) from a teacher collect log; "
-        "full teacher step = vbl_matrices at the recorded r, u_d + continuous Riccati + OSQP force QP; "
+        "how": f"in process, one thread, {n} two-leg inputs ({pair}): {data.what}; "
+        "full teacher step = vbl_matrices at the input's r, u_d + continuous Riccati + OSQP force QP; "
         "cached = the QP alone with P cached; nn = the 12-10-10-6 numpy forward pass; medians, "
         f"p99 full/cached/nn = {_pct(t_full, 99):.0f}/{_pct(t_cached, 99):.0f}/{_pct(t_nn, 99):.1f} us; {net_note}",
         "target": "nn_vs_qp_speedup >= 100",
@@ -334,40 +400,24 @@ def bench_steps(cfg: BenchConfig, log: Path) -> dict[str, Any]:
     return out
 
 
-def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
+def bench_trainer(cfg: BenchConfig, data: BenchData) -> dict[str, Any]:
     """One ADMM macro-iteration and one certificate on a fixed small dataset."""
     from controller.nn_policy import TanhPolicy, load_model
     from trainer.admm import AdmmConfig, admm_train
     from trainer.certificate import solve_certificate
-    from trainer.dataset import load_dataset
     from trainer.network import PretrainConfig, pretrain
 
-    ds = load_dataset([log], "rflh")
-    n = min(2000, len(ds.x_train))
-    x, y = ds.x_train[:n], ds.y_train[:n]
+    x, y = data.x, data.y
     k = cfg.admm_iters
     acfg = AdmmConfig(epochs=10, max_iter=k, min_iter=k, vbar_scale=0.125, final_certificate=False)
-    shipped = SHIPPED_MODELS / "rflh.npz"
-    if cfg.quick and shipped.is_file():
-        # Quick (CI): the macro-iteration starts from the shipped rflh network on its own nominal
-        # model, a certified point, so the initial (Q, L) step starts from a solved certificate SDP
-        # instead of a few-epoch pre-trained network's (two to three times as many solves). The
-        # samples are rescaled to that network's output scale; the macro-iteration is the same work.
-        start, _c, meta = load_model(shipped)
-        nm = meta["nominal_model"]
-        A_d, B_d = np.asarray(nm["A_d"]).reshape(12, 12), np.asarray(nm["B_d"]).reshape(12, 6)
-        w = (start.W1, start.W2, start.W3)
-        e_scale, du_scale = start.e_scale, start.du_scale
-        y, y_val = y * (ds.du_scale / du_scale), ds.y_val * (ds.du_scale / du_scale)
-        x_val = ds.x_val * (ds.e_scale / e_scale)
-        x = x * (ds.e_scale / e_scale)
-        start_note = f"from the shipped network {shipped.name} (quick)"
-    else:
+    if data.start is None:
         w, _hist = pretrain(x, y, PretrainConfig(epochs=cfg.pretrain_epochs, patience=10))
-        A_d, B_d, x_val, y_val = ds.nominal.A_d, ds.nominal.B_d, ds.x_val, ds.y_val
-        e_scale, du_scale = ds.e_scale, ds.du_scale
         start_note = f"{cfg.pretrain_epochs} pre-training epochs"
-    res = admm_train(A_d, B_d, x, y, x_val, y_val, w, acfg, e_scale=e_scale, du_scale=du_scale)
+    else:
+        w, start_note = data.start, "the given weights"
+    res = admm_train(
+        data.A_d, data.B_d, x, y, data.x_val, data.y_val, w, acfg, e_scale=data.e_scale, du_scale=data.du_scale
+    )
     per_iter = [float(row["seconds"]) for row in res.log]
     sdp = ", ".join(
         f"{row['status']} ({row['solver']}, {row.get('sdp_solves', 1)} solve(s), {row['sdp_seconds']:.1f} s)"
@@ -375,14 +425,15 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
     )
     # certify_s: the certificate of the shipped rflh network (the one a user re-derives), at the v-bar
     # scale grid that `ultraslow certify` settles on for it, so the figure is one real SDP search.
+    shipped = SHIPPED_MODELS / "rflh.npz"
     if shipped.is_file():
         pol, _c, meta = load_model(shipped)
         nm = meta["nominal_model"]
         A_d, B_d = np.asarray(nm["A_d"]).reshape(12, 12), np.asarray(nm["B_d"]).reshape(12, 6)
         what = "the shipped rflh network"
     else:
-        pol = TanhPolicy(*res.weights, e_scale=ds.e_scale, du_scale=ds.du_scale)
-        A_d, B_d = ds.nominal.A_d, ds.nominal.B_d
+        pol = TanhPolicy(*res.weights, e_scale=data.e_scale, du_scale=data.du_scale)
+        A_d, B_d = data.A_d, data.B_d
         what = "the bench's own 2-iteration network"
     t0 = time.perf_counter()
     cert = solve_certificate(A_d, B_d, pol, scales=cfg.certify_scales, n_verify=300 if cfg.quick else 1000)
@@ -391,8 +442,7 @@ def bench_trainer(cfg: BenchConfig, log: Path) -> dict[str, Any]:
         "phase2_macro_iter_s": float(np.median(per_iter)) if per_iter else float("nan"),
         "certify_s": certify_s,
         "_trainer": {
-            "how": f"{n} samples of a teacher collect log, start: {start_note}, 10 Adam epochs "
-            f"per macro-iteration, {k} macro-iteration(s) "
+            "how": f"{data.what}; start: {start_note}, 10 Adam epochs per macro-iteration, {k} macro-iteration(s) "
             f"(median of their seconds, Adam + (Q, L) SDP; SDP steps: {sdp}; the initial (Q, L) step, not counted, "
             f"{res.init.get('seconds', float('nan')):.1f} s); certify = solve_certificate of {what} over v-bar "
             f"scales {'/'.join(f'{v:g}' for v in cfg.certify_scales)} incl. verification; feasible: {cert.feasible} "
@@ -413,10 +463,20 @@ def run_bench(cfg: BenchConfig, echo: Callable[[str], None] | None = None) -> di
             ("transports", lambda: bench_rtt(cfg)),
             ("stack", lambda: bench_stack(cfg, available_policies(), tmp)),
             ("realtime", lambda: bench_realtime(cfg, available_policies()[-1], tmp)),
-            ("collect", lambda: {"_collect_log": str(_collect(tmp, cfg.collect_s, 1.0 if cfg.quick else None))}),
-            ("steps", lambda: bench_steps(cfg, Path(res["_collect_log"]))),
-            ("trainer", lambda: bench_trainer(cfg, Path(res["_collect_log"]))),
         ]
+        data: list[BenchData] = []
+        quick_model = SHIPPED_MODELS / "rflh.npz"
+        if cfg.quick and quick_model.is_file():
+            # Quick (CI): no collect run (its 13 s of wall time); the inputs are synthetic.
+            stages.append(("data", lambda: data.append(synthetic_data(cfg, quick_model)) or {}))
+        else:
+            def collect() -> dict[str, Any]:
+                log = _collect(tmp, cfg.collect_s, 1.0 if cfg.quick else None)
+                data.append(recorded_data(cfg, log))
+                return {"_collect_log": str(log)}
+
+            stages.append(("collect", collect))
+        stages += [("steps", lambda: bench_steps(cfg, data[0])), ("trainer", lambda: bench_trainer(cfg, data[0]))]
         for name, fn in stages:
             t0 = time.perf_counter()
             if echo:
