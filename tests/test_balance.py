@@ -303,6 +303,16 @@ def test_teacher_keeps_previous_forces_on_qp_failure_then_reports_failed() -> No
         assert out.failed == (k == 2)
 
 
+def _lfrh_hold_plan(ms):  # type: ignore[no-untyped-def]
+    """The plan of an lfrh two-leg hold 0.5 s in, from the model state ``ms``."""
+    cfg = ScheduleConfig(pairs=("lfrh",))
+    s = replace(initial_state(0.0), phase=Phase.HOLD, t0=0.0, pair_index=0,
+                com_anchor_xy=ms.p_com_world[:2].copy(), lift_base=ms.p_feet_base.copy(),
+                up_base=np.array([0.0, 0.0, 1.0]))
+    ev = replace(_events(0.5, com_xy=ms.p_com_world[:2], feet=ms.p_contact_world), p_feet_base=ms.p_feet_base)
+    return plan(cfg, s, ev)
+
+
 def test_network_hook_gives_two_leg_forces_through_the_guard() -> None:
     rm, ms, body = _home_state()
     calls = []
@@ -312,12 +322,7 @@ def test_network_hook_gives_two_leg_forces_through_the_guard() -> None:
         return np.array([0.0, 0.0, 500.0, 50.0, 0.0, 0.0])  # beyond f_max and the pyramid
 
     teacher = BalanceController(BalanceConfig(), rm, networks={"lfrh": net})
-    cfg = ScheduleConfig(pairs=("lfrh",))
-    s = replace(initial_state(0.0), phase=Phase.HOLD, t0=0.0, pair_index=0,
-                com_anchor_xy=ms.p_com_world[:2].copy(), lift_base=ms.p_feet_base.copy(),
-                up_base=np.array([0.0, 0.0, 1.0]))
-    ev = replace(_events(0.5, com_xy=ms.p_com_world[:2], feet=ms.p_contact_world), p_feet_base=ms.p_feet_base)
-    p = plan(cfg, s, ev)
+    p = _lfrh_hold_plan(ms)
     _, out = teacher.tick(p, ms, body, HOME_Q, np.zeros(N_MOTORS))
     assert out.source == "nn" and len(calls) == 1 and calls[0].shape == (12,)
     sup = support_mask("lfrh")
@@ -329,12 +334,7 @@ def test_teacher_taking_over_from_a_network_solves_P_at_once() -> None:
     # A network's ticks do not refresh P; the teacher's first tick after them solves it whole.
     rm, ms, body = _home_state()
     teacher = BalanceController(BalanceConfig(), rm, networks={"lfrh": lambda e: np.zeros(6)})
-    cfg = ScheduleConfig(pairs=("lfrh",))
-    s = replace(initial_state(0.0), phase=Phase.HOLD, t0=0.0, pair_index=0,
-                com_anchor_xy=ms.p_com_world[:2].copy(), lift_base=ms.p_feet_base.copy(),
-                up_base=np.array([0.0, 0.0, 1.0]))
-    ev = replace(_events(0.5, com_xy=ms.p_com_world[:2], feet=ms.p_contact_world), p_feet_base=ms.p_feet_base)
-    p = plan(cfg, s, ev)
+    p = _lfrh_hold_plan(ms)
     for _ in range(BalanceConfig().riccati_every + 5):
         _, out = teacher.tick(p, ms, body, HOME_Q, np.zeros(N_MOTORS))
         assert out.source == "nn"

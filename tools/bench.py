@@ -383,7 +383,7 @@ def bench_steps(cfg: BenchConfig, data: BenchData) -> dict[str, Any]:
     t_full = _timeit(full, n, warm=min(20, n))
     t_cached = _timeit(cached, n)
     t_nn = _timeit(nn, n)
-    out = {
+    out: dict[str, Any] = {
         "nn_step_us": float(np.median(t_nn)),
         "vbl_qp_step_us": float(np.median(t_full)),
         "vbl_qp_cached_step_us": float(np.median(t_cached)),
@@ -468,7 +468,11 @@ def run_bench(cfg: BenchConfig, echo: Callable[[str], None] | None = None) -> di
         quick_model = SHIPPED_MODELS / "rflh.npz"
         if cfg.quick and quick_model.is_file():
             # Quick (CI): no collect run (its 13 s of wall time); the inputs are synthetic.
-            stages.append(("data", lambda: data.append(synthetic_data(cfg, quick_model)) or {}))
+            def synthetic() -> dict[str, Any]:
+                data.append(synthetic_data(cfg, quick_model))
+                return {}
+
+            stages.append(("data", synthetic))
         else:
             def collect() -> dict[str, Any]:
                 log = _collect(tmp, cfg.collect_s, 1.0 if cfg.quick else None)
