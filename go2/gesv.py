@@ -14,12 +14,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import lapack
 
-
-def _read_only(a: np.ndarray) -> np.ndarray:
-    a.flags.writeable = False
-    return a
-
-
 #: Identity right-hand sides by size, for inv (gesv copies its right-hand side: overwrite_b=0).
 _EYE: dict[int, np.ndarray] = {}
 
@@ -37,7 +31,8 @@ def inv(A: np.ndarray) -> np.ndarray:
     n = A.shape[0]
     eye = _EYE.get(n)
     if eye is None:
-        eye = _EYE[n] = _read_only(np.eye(n))
+        eye = _EYE[n] = np.eye(n)
+        eye.flags.writeable = False  # shared between calls
     _, _, A_inv, info = lapack.dgesv(A, eye)
     if info != 0:
         raise np.linalg.LinAlgError("Singular matrix")

@@ -313,16 +313,15 @@ def synthetic_data(cfg: BenchConfig, model_file: Path, n_train: int = 2000, n_va
     that plant, the teacher's weights); the ADMM starts from the shipped weights. The timed work
     (Riccati, QP, forward pass, Adam, the SDPs) is the full bench's; only its inputs differ."""
     from controller.nn_policy import load_model
-    from controller.vbl import lqr_weights, riccati
     from go2.constants import SAFETY_BOX
+    from trainer.pipeline import teacher_gain
 
     net, _c, meta = load_model(model_file)
     nm = meta["nominal_model"]
     mass, inertia = float(nm["mass"]), np.asarray(nm["inertia"], dtype=float).reshape(3, 3)
     r, u_d = np.asarray(nm["r_feet_world"], dtype=float).reshape(2, 3), np.asarray(nm["u_d"], dtype=float).reshape(2, 3)
     A, B = np.asarray(nm["A"], dtype=float).reshape(12, 12), np.asarray(nm["B"], dtype=float).reshape(12, 6)
-    Q, R = lqr_weights(2)
-    K = np.linalg.solve(R, B.T @ riccati(A, B, Q, R))
+    K = teacher_gain(A, B)
     rng = np.random.default_rng(0)
     e = rng.uniform(-0.003, 0.003, (max(cfg.step_n, n_train) + n_val, 12)) * SAFETY_BOX
     y_all = -(e @ K.T) / net.du_scale
