@@ -22,7 +22,10 @@ Per tick (DESIGN.md "The mathematics" and the feasibility findings):
    otherwise re-solved every ``riccati_every`` ticks one sign-iteration step per tick
    (:class:`controller.vbl.SignRiccati`: no tick carries a whole solve), on the teacher's ticks
    only: a network's tick does not use P, and when the teacher takes over from a network P is
-   solved at once from that tick's model. Between solves B is
+   solved at once from that tick's model. The periodic re-solve is not on the state-to-command
+   path: the tick notes its model, and :meth:`BalanceController.after_command` (called once the
+   command is out) starts or steps the solve, so a converged P is used from the next tick on
+   (it was ~90 µs a step and ~330 µs on a solve's first tick, right before the QP). Between solves B is
    rebuilt each tick from J⁻¹R_dᵀ cached at the solve's start (:func:`input_matrix`). Four feet
    use ``q_diag_four`` (stiffer CoM position), two feet ``q_diag`` (the findings' weights).
 5. δf from ``ForceQP.solve`` (or, in two-leg mode with a network for the pair, δu from the
@@ -187,6 +190,8 @@ class BalanceMemory:
     yaw_d: float | None = None
     riccati_job: SignRiccati | None = None  # the periodic re-solve in progress
     riccati_job_JiRt: np.ndarray = field(default_factory=lambda: np.eye(3))  # J⁻¹R_dᵀ at its start
+    # The teacher tick's model for the periodic re-solve, taken by ``after_command`` (None: none asked).
+    refresh_model: tuple | None = None
     selector_pair: str | None = None  # the two-leg phase the selector's latch belongs to
     selector_why: str = ""  # why the teacher took over from the network in it ("" : it did not)
     selector_left: bool = False  # the error left the box under the teacher in it (four legs asked)
@@ -213,7 +218,8 @@ class BalanceOutput:
     ref: the reference; e (12,); delta_f, f_world (4, 3) [N] (zero rows for swing feet);
     qp: the QP result (None when a network gave δu or the tick failed before the QP);
     source: "qp" | "nn" | "previous" (forces kept after a failure); riccati_solved: P was
-    re-solved this tick; failure: text of this tick's failure ("" if none); failed: the
+    solved whole this tick, before its QP (a periodic re-solve that converges after the command
+    is :meth:`BalanceController.after_command`'s answer); failure: text of this tick's failure ("" if none); failed: the
     consecutive-failure limit was reached; support: the feet whose forces were chosen (4,).
     """
 
@@ -389,22 +395,32 @@ class BalanceController:
         mem.P_behind = False
         return ""
 
-    def _refresh_riccati(self, body: BodyEstimate, ref: Reference, r: np.ndarray, f_loaded: np.ndarray,
-                         support: np.ndarray, loaded: np.ndarray) -> bool:
-        """The periodic re-solve, one sign-iteration step per tick (:class:`SignRiccati`): every
-        ``riccati_every`` ticks a solve starts from this tick's A, B; when it converges (~9 ticks
-        later) its P and the J⁻¹R_dᵀ of its start replace the held ones. A failed re-solve keeps
-        the previous P. Returns whether P was replaced this tick."""
+    def after_command(self) -> bool:
+        """The tick's work that its command does not wait for; call it once the command is out.
+
+        The periodic Riccati re-solve, one sign-iteration step per teacher tick
+        (:class:`SignRiccati`), on the model the tick noted: every ``riccati_every`` ticks a solve
+        starts from that tick's A, B; when it converges (~9 ticks later) its P and the J⁻¹R_dᵀ of
+        its start replace the held ones, for the next tick's QP. A failed re-solve keeps the
+        previous P. Returns whether P was replaced. A tick without a call leaves its model noted
+        until the next tick replaces it (nothing else waits for it)."""
+        model, self.mem.refresh_model = self.mem.refresh_model, None
+        if model is None:
+            return False
+        return self._refresh_riccati(*model)
+
+    def _refresh_riccati(self, mass_kg: float, I_com_world: np.ndarray, R_d: np.ndarray, r: np.ndarray,
+                         f_loaded: np.ndarray, support: np.ndarray, loaded: np.ndarray) -> bool:
         mem = self.mem
         job = mem.riccati_job
         if job is None:
             if mem.ticks_since_riccati < self.cfg.riccati_every:
                 return False
-            A, B_all = vbl_matrices(body.mass_kg, body.I_com_world, ref.R_world_base, r, f_loaded)
+            A, B_all = vbl_matrices(mass_kg, I_com_world, R_d, r, f_loaded)
             Q, R = self._Q_R[int(support.sum())]
             job = SignRiccati(A, B_all[:, np.repeat(support[loaded], 3)], Q, R)
             mem.riccati_job = job
-            mem.riccati_job_JiRt = inertia_map(body.I_com_world, ref.R_world_base)
+            mem.riccati_job_JiRt = inertia_map(I_com_world, R_d)
             mem.ticks_since_riccati = 0
         try:
             if not job.step():
@@ -429,6 +445,7 @@ class BalanceController:
         """One force-controlled tick (FOUR_LEG or TWO_LEG plan). q, dq (12,) measured [rad, rad/s];
         held: a two-foot model to use instead of this tick's (module docstring)."""
         cfg, mem = self.cfg, self.mem
+        mem.refresh_model = None  # a model noted by an earlier tick whose after_command never came
         if mem.z_d is None or mem.yaw_d is None:
             mem.z_d = float(body.p_com_world[2])
             mem.yaw_d = yaw_of(body.R_world_base)
@@ -480,7 +497,9 @@ class BalanceController:
                         failure = ric_fail
                     self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
                 elif net is None:
-                    riccati_solved = self._refresh_riccati(body, ref, r, f_ref4[loaded], support, loaded)
+                    # The periodic re-solve runs after the command (after_command), on this tick's model.
+                    mem.refresh_model = (body.mass_kg, body.I_com_world, ref.R_world_base, r, f_ref4[loaded],
+                                         support, loaded)
                 else:
                     mem.P_behind = True  # only the teacher's ticks refresh P: a network's do not use it
                 mem.ticks_since_riccati += 1

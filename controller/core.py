@@ -326,7 +326,18 @@ class Controller:
     def step(self, st: wire.State, footholds: bytes | None = None) -> tuple[JointCommand, dict[str, dict]]:
         """One control tick. Returns the command and log records ``{topic: message}``."""
         jc = self.step_command(st, footholds)
+        self.after_command()
         return jc, self.take_log()
+
+    def after_command(self) -> None:
+        """The last tick's work that its command does not wait for (the teacher's periodic Riccati
+        re-solve, :meth:`BalanceController.after_command`): a runner calls it once the command is
+        out, before :meth:`take_log`. Its results are used from the next tick on."""
+        if self.teacher is None or not self.teacher.after_command():
+            return
+        qp = self._info.get("/qp")
+        if qp is not None:  # the tick's record says P was replaced at it
+            self._info["/qp"] = partial(_riccati_replaced, qp)
 
     def take_log(self) -> dict[str, dict]:
         """The log records of the last :meth:`step_command` ``{topic: message}``, built now (once).
@@ -600,6 +611,10 @@ def _reference_record(plan: sched.PhasePlan, out: BalanceOutput) -> dict:
         "support": [bool(x) for x in plan.support],
         "load": _arr(plan.load),
     }
+
+
+def _riccati_replaced(record: partial) -> dict:
+    return {**record(), "riccati": True}
 
 
 def _qp_record(out: BalanceOutput) -> dict:

@@ -31,7 +31,8 @@ from go2.constants import F_MAX, F_MIN, MU_DEFAULT, N_E, N_LEGS
 _ROWS_PER_FOOT = 5
 _N_X = 3 * N_LEGS
 _N_ROWS = _ROWS_PER_FOOT * N_LEGS
-_INF = np.inf
+#: OSQP's infinity (its bounds are clipped to ±OSQP_INFTY: the same as ±inf to it).
+_INF = float(osqp.constant("OSQP_INFTY"))
 
 
 class ForceQPError(VblError):
@@ -102,6 +103,38 @@ def _constraint_matrix(mu: float) -> sp.csc_matrix:
     return A
 
 
+class _TickSolver:
+    """The per-tick ``update(q, l, u)`` + ``solve()`` of one OSQP workspace.
+
+    Through the solver object that ``osqp.OSQP`` wraps (osqp 1.x: ``osqp.OSQP._solver``, the
+    extension's ``OSQPSolver``) when it has one: the wrapper's ``update`` and ``solve`` spend
+    ~60 µs a tick in Python around the C calls (an ``importlib`` lookup of OSQP_INFTY per call,
+    a namespace of every info field), a tenth of a teacher tick. Same C calls, same answers
+    (``tests/test_force_qp.py`` compares both paths); bounds are given within ±OSQP_INFTY, as
+    the wrapper would clip them. Other osqp versions take the wrapper's path.
+    """
+
+    def __init__(self, solver: osqp.OSQP) -> None:
+        self.solver = solver
+        ext = getattr(solver, "_solver", None)
+        self.direct = ext is not None and all(
+            hasattr(ext, a) for a in ("update_data_vec", "solve", "info", "solution")
+        )
+        self._ext = ext
+
+    def update_solve(self, q: np.ndarray, lo: np.ndarray, up: np.ndarray) -> tuple[np.ndarray | None, str, int]:
+        """(x, status text, iterations) of the problem with these q, l, u."""
+        if self.direct:
+            ext = self._ext
+            ext.update_data_vec(q=q, l=lo, u=up)
+            ext.solve()
+            info = ext.info
+            return ext.solution.x, str(info.status), int(info.iter)
+        self.solver.update(q=q, l=lo, u=up)
+        res = self.solver.solve(raise_error=False)
+        return res.x, str(res.info.status), int(res.info.iter)
+
+
 class ForceQP:
     """min 2 eᵀ P B δu + δuᵀ R δu + ‖δu − δu_prev‖²_S  s.t. per stance foot |f_x|,|f_y| ≤ (μ/√2) f_z,
     f_min ≤ f_z ≤ f_max, f = f_ref + δf; swing feet δf = −f_ref (= 0 force). Always 4 feet × 3
@@ -136,6 +169,7 @@ class ForceQP:
             eps_dual_inf=1e-7,
             adaptive_rho=True,
         )
+        self._tick_solver = _TickSolver(self._solver)
 
     @property
     def mu(self) -> float:
@@ -217,12 +251,8 @@ class ForceQP:
         self._u[:] = up
         f_ref = self._f_ref_all
         f_ref.reshape(_N_X)[:] = f_ref_l
-        solver = self._solver
-        solver.update(q=self._q, l=self._l, u=self._u)
-        res = solver.solve(raise_error=False)
-        status = str(res.info.status)
+        x, status, iterations = self._tick_solver.update_solve(self._q, self._l, self._u)
         ok = status == "solved"
-        x = res.x
         if x is None or not np.all(np.isfinite(x)):
             delta = np.zeros((N_LEGS, 3))
             ok = False
@@ -257,7 +287,7 @@ class ForceQP:
             f_world=f_world,
             status=status,
             ok=ok,
-            iterations=int(res.info.iter),
+            iterations=iterations,
             solve_time_s=time.perf_counter() - t0,
             max_correction_n=correction,
         )

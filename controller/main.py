@@ -147,6 +147,7 @@ def run_controller(opts: ControllerOptions) -> dict:
                     break
                 continue
             t_recv = time.perf_counter()
+            c_recv = time.thread_time()
             msg = rx.accept(payload)
             # A controller that fell behind answers the newest state, not a backlog: states already
             # waiting are accepted in order (seq tracking, drop counts) and all but the newest skipped.
@@ -180,6 +181,7 @@ def run_controller(opts: ControllerOptions) -> dict:
             cmd_payload = wire.encode_command(cmd)
             link.send_command(cmd_payload)
             t_sent = time.perf_counter()
+            c_sent = time.thread_time()
             # Everything below is bookkeeping and logs: after the command went out.
             for d in decisions:
                 rec = d.to_log()
@@ -196,6 +198,7 @@ def run_controller(opts: ControllerOptions) -> dict:
                 overruns += 1
             ticks += 1
             t = ctrl.t
+            ctrl.after_command()  # the work the command did not wait for
             info = ctrl.take_log()  # built now, after the command went out
             if log is not None:
                 log.write(
@@ -229,7 +232,11 @@ def run_controller(opts: ControllerOptions) -> dict:
                         "t_ff": _arr(jc.t_ff),
                     },
                 )
-                log.write("/timing", t, {"recv_to_send_us": lat_us, "state_seq": msg.seq})
+                log.write(
+                    "/timing",
+                    t,
+                    {"recv_to_send_us": lat_us, "cpu_us": (c_sent - c_recv) * 1e6, "state_seq": msg.seq},
+                )
                 for topic, obj in info.items():
                     log.write(topic, t, obj)
             if opts.duration_s is not None and t >= opts.duration_s - 1e-9:

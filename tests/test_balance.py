@@ -344,6 +344,34 @@ def test_teacher_taking_over_from_a_network_solves_P_at_once() -> None:
     assert out.source == "qp" and out.riccati_solved and not teacher.mem.P_behind
 
 
+def test_periodic_riccati_re_solve_runs_after_the_command_and_serves_the_next_tick() -> None:
+    # The teacher's tick only notes its model; after_command starts and steps the re-solve, and
+    # the P it converges to is the one the next tick's QP uses. Without after_command nothing moves.
+    rm, ms, body = _home_state()
+    teacher = BalanceController(BalanceConfig(), rm)
+    p = _lfrh_hold_plan(ms)
+    _, out = teacher.tick(p, ms, body, HOME_Q, np.zeros(N_MOTORS))
+    assert out.riccati_solved  # the first tick solves whole, before its QP
+    P0 = teacher.mem.P
+    every = BalanceConfig().riccati_every
+    for _ in range(every + 3):
+        teacher.tick(p, ms, body, HOME_Q, np.zeros(N_MOTORS))
+        assert teacher.mem.riccati_job is None and teacher.mem.P is P0
+    replaced_at = None
+    for k in range(every + 40):
+        _, out = teacher.tick(p, ms, body, HOME_Q, np.zeros(N_MOTORS))
+        assert not out.riccati_solved and out.source == "qp"
+        P_used = teacher.mem.P
+        if teacher.after_command():
+            replaced_at = k
+            assert teacher.mem.P is not P_used  # replaced after this tick's command
+            break
+        assert teacher.mem.P is P_used
+    assert replaced_at is not None and replaced_at >= 1  # a sign-iteration step per call
+    np.testing.assert_allclose(teacher.mem.P, P0, rtol=1e-6, atol=1e-9)  # the same model: the same P
+    assert not teacher.after_command()  # nothing noted since the last tick
+
+
 def test_balance_config_refuses_bad_values() -> None:
     with pytest.raises(BalanceError, match="q_diag"):
         BalanceConfig(q_diag=(1.0,) * 11)

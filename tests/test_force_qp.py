@@ -257,6 +257,27 @@ def test_stance_change_without_rebuild() -> None:
         _check_feasible(res.f_world, mask, qp.cfg)
 
 
+def test_direct_workspace_path_gives_the_wrappers_answers() -> None:
+    """The per-tick update + solve through OSQP's extension solver (the pinned osqp) answers
+    exactly as osqp.OSQP.update + solve, tick for tick, warm starts, stance changes and an
+    iteration-limited failure included."""
+    fast, slow = ForceQP(ForceQPConfig()), ForceQP(ForceQPConfig())
+    assert fast._tick_solver.direct
+    slow._tick_solver.direct = False
+    rng = np.random.default_rng(23)
+    prev = None
+    for k in range(120):
+        mask_name = ("four", "lfrh", "rflh")[(k // 40) % 3]
+        P, B, f_ref = GO2[mask_name]
+        e = rng.uniform(-1, 1, 12) * SAFETY_BOX * (0.4 if k == 75 else 0.02)
+        a = fast.solve(e, P, B, f_ref, MASKS[mask_name], prev)
+        b = slow.solve(e, P, B, f_ref, MASKS[mask_name], prev)
+        assert (a.status, a.ok, a.iterations) == (b.status, b.ok, b.iterations)
+        np.testing.assert_array_equal(a.f_world, b.f_world)
+        np.testing.assert_array_equal(a.delta_f, b.delta_f)
+        prev = a.delta_f
+
+
 def test_failure_is_reported() -> None:
     qp = ForceQP(ForceQPConfig(max_iter=1))
     P, B, f_ref = GO2["four"]

@@ -539,7 +539,8 @@ def replay(
         typer.echo(f"  max |difference| {f:6s} {v:.6g}")
     if "step_us_p50" in d:
         typer.echo(
-            f"  controller step in process (decode state -> step -> encode command): median {d['step_us_p50']:.0f} us, "
+            "  controller state-to-command path in process (decode state -> step_command -> encode command): "
+            f"median {d['step_us_p50']:.0f} us, "
             f"p99 {d['step_us_p99']:.0f} us, max {d['step_us_max']:.0f} us"
         )
 

@@ -45,8 +45,10 @@ class ReplayResult:
         }
 
     def timing(self) -> dict:
-        """Per-tick time of the controller's work in process (no transport, no log): the median,
-        99th percentile and largest of decode state -> ``Controller.step`` -> encode command [µs]."""
+        """Per-tick time of the controller's state-to-command path in process (no transport, no
+        log): the median, 99th percentile and largest of decode state -> ``Controller.step_command``
+        -> encode command [µs]. The work after the command (``after_command``, ``take_log``) is
+        done as the controller process does it, untimed."""
         if self.step_us is None or len(self.step_us) == 0:
             return {}
         x = self.step_us
@@ -90,10 +92,13 @@ def replay(
             raw = base64.b64decode(msg["raw"])
             t0 = time.perf_counter()
             st = wire.decode_state(raw)
-            jc, _info = ctrl.step(st, footholds)
+            jc = ctrl.step_command(st, footholds)
             cmd = wire.Command(seq=0, ack=st.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
             wire.encode_command(cmd)
             step_s.append(time.perf_counter() - t0)
+            # As the controller process does once the command is out (not timed: off that path).
+            ctrl.after_command()
+            ctrl.take_log()
             pending = wire.quantise_command(cmd)
         elif topic == "/lowcmd" and pending is not None:
             logged = wire.decode_command(base64.b64decode(msg["raw"]))
