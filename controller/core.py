@@ -42,6 +42,7 @@ the error left the box under the teacher).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -344,8 +345,14 @@ class Controller:
 
         Records that are costly to build wait as a ``functools.partial`` over values of their tick
         (fresh objects of that tick, never changed after it)."""
+        return self.take_log_later()()
+
+    def take_log_later(self) -> Callable[[], dict[str, dict]]:
+        """:meth:`take_log` as a function that builds the records when called: at any later time,
+        with the same result (they are built from that tick's values only), so a runner can leave
+        the building to the time it waits for its next state."""
         info, self._info = self._info, {}
-        return {k: (v() if isinstance(v, partial) else v) for k, v in info.items()}
+        return partial(_build_records, info)
 
     def step_command(self, st: wire.State, footholds: bytes | None = None) -> JointCommand:
         """One control tick: the command only. Its log records are built by :meth:`take_log`,
@@ -611,6 +618,10 @@ def _reference_record(plan: sched.PhasePlan, out: BalanceOutput) -> dict:
         "support": [bool(x) for x in plan.support],
         "load": _arr(plan.load),
     }
+
+
+def _build_records(info: dict) -> dict[str, dict]:
+    return {k: (v() if isinstance(v, partial) else v) for k, v in info.items()}
 
 
 def _riccati_replaced(record: partial) -> dict:

@@ -11,7 +11,9 @@ import base64
 import json
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +27,7 @@ from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkConfig, fault_config_for
 
 from .collect import CollectConfig
-from .core import Controller, ControllerConfig, Mode
+from .core import Controller, ControllerConfig, JointCommand, Mode
 from .faults import FaultRules, FaultRulesConfig
 
 
@@ -77,6 +79,50 @@ class _ArrivalClockLink(ControllerLink):
         for p in out:
             self._note(p)
         return out
+
+
+def _tick_records(
+    msg: wire.State, payload: bytes, seq: int, cmd_payload: bytes, jc: JointCommand, lat_us: float, cpu_us: float,
+    decisions: list, footholds: bytes | None, records: Callable[[], dict[str, dict]],
+) -> list[tuple[str, dict]]:
+    """One tick's log records, in the order they are stored: /fault decisions, new footholds,
+    the state and the command (decoded values and raw wire bytes), the tick's timing, then the
+    controller's own records (:meth:`Controller.take_log_later`)."""
+    out: list[tuple[str, dict]] = [("/fault", d.to_log()) for d in decisions]
+    if footholds is not None:
+        out.append(("/footholds", {"raw": footholds.decode()}))
+    out.append((
+        "/lowstate",
+        {
+            "seq": msg.seq,
+            "tick": msg.tick,
+            "raw": base64.b64encode(payload).decode(),
+            "q": _arr(msg.q),
+            "dq": _arr(msg.dq),
+            "tau": _arr(msg.tau),
+            "flags": np.asarray(msg.flags),
+            "quat": _arr(msg.quat),
+            "gyro": _arr(msg.gyro),
+            "acc": _arr(msg.acc),
+            "foot_force": _arr(msg.foot_force),
+        },
+    ))
+    out.append((
+        "/lowcmd",
+        {
+            "seq": seq,
+            "ack": msg.seq,
+            "raw": base64.b64encode(cmd_payload).decode(),
+            "p_des": _arr(jc.p_des),
+            "v_des": _arr(jc.v_des),
+            "kp": _arr(jc.kp),
+            "kd": _arr(jc.kd),
+            "t_ff": _arr(jc.t_ff),
+        },
+    ))
+    out.append(("/timing", {"recv_to_send_us": lat_us, "cpu_us": cpu_us, "state_seq": msg.seq}))
+    out.extend(records().items())
+    return out
 
 
 #: The certified networks shipped with the package (one per pair: lfrh.npz, rflh.npz).
@@ -183,62 +229,29 @@ def run_controller(opts: ControllerOptions) -> dict:
             t_sent = time.perf_counter()
             c_sent = time.thread_time()
             # Everything below is bookkeeping and logs: after the command went out.
-            for d in decisions:
-                rec = d.to_log()
-                if d.rule != "hold" and len(fault_log) < FAULT_LOG_MAX:
-                    fault_log.append(rec)
-                if log is not None:
-                    log.write("/fault", msg.tick * TICK_UNIT_S, rec)
-            if footholds is not None and footholds != last_footholds and log is not None:
-                log.write("/footholds", msg.tick * TICK_UNIT_S, {"raw": footholds.decode()})
-                last_footholds = footholds
             lat_us = (t_sent - t_recv) * 1e6
             latencies_us.append(lat_us)
             if lat_us > 2000.0:
                 overruns += 1
             ticks += 1
             t = ctrl.t
+            for d in decisions:
+                if d.rule != "hold" and len(fault_log) < FAULT_LOG_MAX:
+                    fault_log.append(d.to_log())
             ctrl.after_command()  # the work the command did not wait for
-            info = ctrl.take_log()  # built now, after the command went out
+            records = ctrl.take_log_later()
             if log is not None:
-                log.write(
-                    "/lowstate",
+                new_footholds = footholds if footholds is not None and footholds != last_footholds else None
+                if new_footholds is not None:
+                    last_footholds = new_footholds
+                # The tick's whole log in one append: built, encoded and stored while the loop waits.
+                log.write_later(
                     t,
-                    {
-                        "seq": msg.seq,
-                        "tick": msg.tick,
-                        "raw": base64.b64encode(payload).decode(),
-                        "q": _arr(msg.q),
-                        "dq": _arr(msg.dq),
-                        "tau": _arr(msg.tau),
-                        "flags": np.asarray(msg.flags),
-                        "quat": _arr(msg.quat),
-                        "gyro": _arr(msg.gyro),
-                        "acc": _arr(msg.acc),
-                        "foot_force": _arr(msg.foot_force),
-                    },
+                    partial(
+                        _tick_records, msg, payload, seq, cmd_payload, jc, lat_us, (c_sent - c_recv) * 1e6,
+                        decisions, new_footholds, records,
+                    ),
                 )
-                log.write(
-                    "/lowcmd",
-                    t,
-                    {
-                        "seq": seq,
-                        "ack": msg.seq,
-                        "raw": base64.b64encode(cmd_payload).decode(),
-                        "p_des": _arr(jc.p_des),
-                        "v_des": _arr(jc.v_des),
-                        "kp": _arr(jc.kp),
-                        "kd": _arr(jc.kd),
-                        "t_ff": _arr(jc.t_ff),
-                    },
-                )
-                log.write(
-                    "/timing",
-                    t,
-                    {"recv_to_send_us": lat_us, "cpu_us": (c_sent - c_recv) * 1e6, "state_seq": msg.seq},
-                )
-                for topic, obj in info.items():
-                    log.write(topic, t, obj)
             if opts.duration_s is not None and t >= opts.duration_s - 1e-9:
                 reason = "duration"
                 break

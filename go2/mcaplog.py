@@ -102,6 +102,12 @@ def encode_message(obj: dict[str, Any]) -> bytes:
     return orjson.dumps(obj, default=_default, option=_DUMPS_OPTIONS)
 
 
+#: Markers in the deferred queue in place of a channel id: a write_later's builder, one of its records.
+_BUILD, _RECORD = -1, -2
+#: Messages a waiting builder counts as towards ``max_backlog`` (a controller tick logs ~14).
+_BUILD_WEIGHT = 16
+
+
 class McapLog:
     """Writer of JSON channels; one instance per file. Channels are declared on first write."""
 
@@ -124,8 +130,9 @@ class McapLog:
         self._writer.flush()  # magic, header and metadata on disk at once: a kill leaves a valid head
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
-        self._pending: collections.deque[tuple[int, int, bytes]] | None = collections.deque() if deferred else None
+        self._pending: collections.deque[tuple[int, int, Any]] | None = collections.deque() if deferred else None
         self.max_backlog = 2000  # deferred messages (~0.5 MB, ~130 ticks of the controller's log)
+        self._builders = 0  # write_later builders waiting (each counts as _BUILD_WEIGHT messages)
         self._flush_every_ns = int(flush_every_s * 1e9)
         self._last_flush_ns: int | None = None
         self._closed = False
@@ -155,6 +162,21 @@ class McapLog:
         else:
             self._add(cid, t_ns, data)
 
+    def write_later(self, t_s: float, build: Callable[[], Iterable[tuple[str, dict[str, Any]]]]) -> None:
+        """Log the ``(topic, message)`` records that ``build()`` returns, at log time ``t_s`` [s],
+        in their order; in deferred mode ``build`` runs in :meth:`pump` (or :meth:`close`), not now,
+        and its records are encoded and stored there one at a time. So a control loop hands a
+        whole tick's log over in one append, and building and encoding it waits, like storing,
+        until the loop waits for its next input. ``build`` must read only values that nothing
+        changes afterwards (fresh objects of that tick). Without deferred mode it runs at once."""
+        t_ns = int(round(t_s * 1e9))
+        if self._pending is None:
+            for topic, obj in build():
+                self._add(self._channel(topic, obj), t_ns, encode_message(obj))
+        else:
+            self._pending.append((_BUILD, t_ns, build))
+            self._builders += 1
+
     def _add(self, cid: int, t_ns: int, data: bytes) -> None:
         seq = self._seq[cid] = self._seq[cid] + 1
         self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
@@ -166,7 +188,7 @@ class McapLog:
 
     @property
     def pending(self) -> int:
-        """Messages encoded but not yet stored (deferred mode)."""
+        """Entries waiting to be stored (deferred mode): encoded messages, and write_later builders."""
         return len(self._pending) if self._pending is not None else 0
 
     def pump(self, stop: Callable[[], bool], max_messages: int | None = None) -> int:
@@ -174,7 +196,7 @@ class McapLog:
         were stored; returns how many were stored. A control loop calls this while it waits
         for its next input, with ``stop`` saying that the input is there: the log then never
         delays a tick by more than a few messages (~10 µs each; a chunk's compression, ~0.1 ms
-        at the default chunk size, when one closes it). Memory stays bounded: beyond
+        at the default chunk size, when one closes it; a write_later builder's run). Memory stays bounded: beyond
         ``max_backlog`` waiting messages the log catches up whatever ``stop()`` says (a loop
         that never waits long enough pays then in latency, not in memory)."""
         q = self._pending
@@ -182,8 +204,18 @@ class McapLog:
             return 0
         n = 0
         cap = self.max_backlog
-        while q and (max_messages is None or n < max_messages) and (len(q) > cap or not stop()):
-            self._add(*q.popleft())
+        while q and (max_messages is None or n < max_messages) and (
+            len(q) + (_BUILD_WEIGHT - 1) * self._builders > cap or not stop()
+        ):
+            cid, t_ns, data = q.popleft()
+            if cid == _BUILD:  # a write_later: its records go to the front, encoded one by one
+                self._builders -= 1
+                q.extendleft((_RECORD, t_ns, rec) for rec in reversed(list(data())))
+                continue
+            if cid == _RECORD:
+                topic, obj = data
+                cid, data = self._channel(topic, obj), encode_message(obj)
+            self._add(cid, t_ns, data)
             n += 1
             if n % 8 == 0:
                 time.sleep(0)  # give the GIL away: the input's receive callback needs it to arrive

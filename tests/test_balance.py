@@ -12,6 +12,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import orjson
 import pytest
 
 from controller.balance import (
@@ -392,6 +393,43 @@ def test_policies_stand_unchanged_and_nn_needs_networks() -> None:
     ref = stand_command(ctrl.cfg.stand, StandMemory(t0=0.0, q0=st.q.copy()), 0.0)
     np.testing.assert_array_equal(jc.p_des, ref.p_des)
     assert info["/mode"] == {"mode": "STAND", "policy": "stand"}
+
+
+def test_log_records_built_a_tick_later_equal_those_built_at_once() -> None:
+    # The controller process builds a tick's records while it waits for the next state, i.e. after
+    # the next step_command may have run: they must not depend on when they are built.
+    sc = load_scenario("balance", ["gait.settle_s=0.6", "gait.hold_s=0.2", "gait.pairs=[lfrh]"])
+    sim = Go2Sim(sc)
+    ctrl = Controller(ControllerConfig.for_scenario(sc, "vbl"))
+    twin = Controller(ControllerConfig.for_scenario(sc, "vbl"))
+    later = None
+    prev: dict[str, dict] = {}
+    topics: set[str] = set()
+    for k in range(2400):
+        st = wire.decode_state(wire.encode_state(sim.state()))
+        jc = ctrl.step_command(st)
+        ctrl.after_command()
+        now = ctrl.take_log()
+        jt = twin.step_command(st)
+        np.testing.assert_array_equal(jt.t_ff, jc.t_ff)
+        if later is not None:
+            built = later()  # the previous tick's, after this tick's step_command
+            assert built.keys() == prev.keys()
+            for topic, rec in prev.items():
+                a, b = dict(built[topic]), dict(rec)
+                if topic == "/qp":  # the solve's wall time: a measurement, not a value of the tick
+                    a.pop("solve_us"), b.pop("solve_us")
+                opt = orjson.OPT_SERIALIZE_NUMPY
+                assert orjson.dumps(a, option=opt) == orjson.dumps(b, option=opt), (k, topic)
+        twin.after_command()
+        later, prev = twin.take_log_later(), now
+        topics.update(now)
+        cmd = wire.Command(seq=k, ack=st.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
+        sim.apply_command(wire.decode_command(wire.encode_command(cmd)))
+        sim.step_tick(answered_seq=st.seq)
+        sim.next_state_seq()
+    assert {"/estimate", "/reference", "/e", "/du", "/u", "/qp", "/mode", "/com_model"} <= topics
+    assert ctrl.mem.mode.value.startswith("TWO_LEG")  # the run got to a two-leg phase
 
 
 # ---------------------------------------------------------------------------------------------

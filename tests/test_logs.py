@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -332,6 +333,43 @@ def test_deferred_log_stores_in_pump_and_close_with_numpy_fields(tmp_path: Path)
     assert msgs[0][2] == {"a": [1.0, 2.5, None], "f32": [0.1], "b": [True, False]}
     assert [m["k"] for _, _, m in msgs[1:]] == list(range(9))
     assert msgs[1][2]["v"] == [2.0, 1.0, 0.0]
+
+
+def test_write_later_builds_in_pump_in_order_and_counts_towards_the_backlog(tmp_path: Path) -> None:
+    """write_later hands a tick's records over as one builder: nothing is built at the call, the
+    pump builds it and stores its records one by one (stop() is asked between them), in order
+    with the plain writes, and a waiting builder weighs on the backlog bound. Without deferred
+    mode it is stored at once."""
+    built = []
+
+    def tick(k: int) -> list[tuple[str, dict]]:
+        built.append(k)
+        return [("/a", {"k": k}), ("/b", {"k": k, "v": np.arange(2.0)}), ("/a", {"k": -k})]
+
+    path = tmp_path / "w.mcap"
+    log = McapLog(path, deferred=True)
+    log.write("/a", 0.002, {"k": 100})
+    for k in range(3):
+        log.write_later(0.004 + 0.002 * k, partial(tick, k))
+    assert built == [] and log.pending == 4
+    calls = iter([False, False, False, True])
+    assert log.pump(lambda: next(calls)) == 2  # the plain message, the first builder run, its first record
+    assert built == [0]
+    log.max_backlog = 16  # two builders (2 × 16) plus two records: over it, whatever stop() says
+    assert log.pump(lambda: True) >= 2 and built == [0, 1]
+    log.close()
+    msgs = list(read_messages(path))
+    assert [(tp, m["k"]) for tp, _, m in msgs] == [("/a", 100)] + [
+        rec for k in range(3) for rec in (("/a", k), ("/b", k), ("/a", -k))
+    ]
+    assert msgs[2][2]["v"] == [0.0, 1.0]
+    assert [t for _, t, _ in msgs][1:4] == [0.004] * 3
+
+    eager = McapLog(tmp_path / "e.mcap")
+    eager.write_later(0.002, partial(tick, 7))
+    assert built[-1] == 7
+    eager.close()
+    assert [m["k"] for _, _, m in read_messages(tmp_path / "e.mcap")] == [7, 7, -7]
 
 
 def test_deferred_log_backlog_is_bounded(tmp_path: Path) -> None:
