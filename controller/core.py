@@ -345,14 +345,14 @@ class Controller:
 
         Records that are costly to build wait as a ``functools.partial`` over values of their tick
         (fresh objects of that tick, never changed after it)."""
-        return self.take_log_later()()
+        return _build_records(self.take_log_later())
 
-    def take_log_later(self) -> Callable[[], dict[str, dict]]:
-        """:meth:`take_log` as a function that builds the records when called: at any later time,
-        with the same result (they are built from that tick's values only), so a runner can leave
-        the building to the time it waits for its next state."""
+    def take_log_later(self) -> dict[str, dict | Callable[[], dict]]:
+        """:meth:`take_log` with the records that are costly to build left as functions that build
+        them when called: at any later time, with the same result (they read that tick's values
+        only), so a runner can leave the building to the time it waits for its next state."""
         info, self._info = self._info, {}
-        return partial(_build_records, info)
+        return info
 
     def step_command(self, st: wire.State, footholds: bytes | None = None) -> JointCommand:
         """One control tick: the command only. Its log records are built by :meth:`take_log`,

@@ -83,46 +83,49 @@ class _ArrivalClockLink(ControllerLink):
 
 def _tick_records(
     msg: wire.State, payload: bytes, seq: int, cmd_payload: bytes, jc: JointCommand, lat_us: float, cpu_us: float,
-    decisions: list, footholds: bytes | None, records: Callable[[], dict[str, dict]],
-) -> list[tuple[str, dict]]:
+    decisions: list, footholds: bytes | None, records: dict[str, dict | Callable[[], dict]],
+) -> list[tuple[str, dict | Callable[[], dict]]]:
     """One tick's log records, in the order they are stored: /fault decisions, new footholds,
     the state and the command (decoded values and raw wire bytes), the tick's timing, then the
-    controller's own records (:meth:`Controller.take_log_later`)."""
-    out: list[tuple[str, dict]] = [("/fault", d.to_log()) for d in decisions]
+    controller's own records (:meth:`Controller.take_log_later`); the costly ones as functions
+    that build them (McapLog.write_later builds each in its turn)."""
+    out: list[tuple[str, dict | Callable[[], dict]]] = [("/fault", d.to_log()) for d in decisions]
     if footholds is not None:
         out.append(("/footholds", {"raw": footholds.decode()}))
-    out.append((
-        "/lowstate",
-        {
-            "seq": msg.seq,
-            "tick": msg.tick,
-            "raw": base64.b64encode(payload).decode(),
-            "q": _arr(msg.q),
-            "dq": _arr(msg.dq),
-            "tau": _arr(msg.tau),
-            "flags": np.asarray(msg.flags),
-            "quat": _arr(msg.quat),
-            "gyro": _arr(msg.gyro),
-            "acc": _arr(msg.acc),
-            "foot_force": _arr(msg.foot_force),
-        },
-    ))
-    out.append((
-        "/lowcmd",
-        {
-            "seq": seq,
-            "ack": msg.seq,
-            "raw": base64.b64encode(cmd_payload).decode(),
-            "p_des": _arr(jc.p_des),
-            "v_des": _arr(jc.v_des),
-            "kp": _arr(jc.kp),
-            "kd": _arr(jc.kd),
-            "t_ff": _arr(jc.t_ff),
-        },
-    ))
+    out.append(("/lowstate", partial(_lowstate_record, msg, payload)))
+    out.append(("/lowcmd", partial(_lowcmd_record, msg, seq, cmd_payload, jc)))
     out.append(("/timing", {"recv_to_send_us": lat_us, "cpu_us": cpu_us, "state_seq": msg.seq}))
-    out.extend(records().items())
+    out.extend(records.items())
     return out
+
+
+def _lowstate_record(msg: wire.State, payload: bytes) -> dict:
+    return {
+        "seq": msg.seq,
+        "tick": msg.tick,
+        "raw": base64.b64encode(payload).decode(),
+        "q": _arr(msg.q),
+        "dq": _arr(msg.dq),
+        "tau": _arr(msg.tau),
+        "flags": np.asarray(msg.flags),
+        "quat": _arr(msg.quat),
+        "gyro": _arr(msg.gyro),
+        "acc": _arr(msg.acc),
+        "foot_force": _arr(msg.foot_force),
+    }
+
+
+def _lowcmd_record(msg: wire.State, seq: int, cmd_payload: bytes, jc: JointCommand) -> dict:
+    return {
+        "seq": seq,
+        "ack": msg.seq,
+        "raw": base64.b64encode(cmd_payload).decode(),
+        "p_des": _arr(jc.p_des),
+        "v_des": _arr(jc.v_des),
+        "kp": _arr(jc.kp),
+        "kd": _arr(jc.kd),
+        "t_ff": _arr(jc.t_ff),
+    }
 
 
 #: The certified networks shipped with the package (one per pair: lfrh.npz, rflh.npz).

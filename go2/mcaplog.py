@@ -164,14 +164,18 @@ class McapLog:
 
     def write_later(self, t_s: float, build: Callable[[], Iterable[tuple[str, dict[str, Any]]]]) -> None:
         """Log the ``(topic, message)`` records that ``build()`` returns, at log time ``t_s`` [s],
-        in their order; in deferred mode ``build`` runs in :meth:`pump` (or :meth:`close`), not now,
-        and its records are encoded and stored there one at a time. So a control loop hands a
+        in their order; a message may be a function that returns it. In deferred mode ``build``
+        runs in :meth:`pump` (or :meth:`close`), not now, and each record is built (a function's
+        call), encoded and stored there in its turn, one at a time. So a control loop hands a
         whole tick's log over in one append, and building and encoding it waits, like storing,
-        until the loop waits for its next input. ``build`` must read only values that nothing
-        changes afterwards (fresh objects of that tick). Without deferred mode it runs at once."""
+        until the loop waits for its next input. ``build`` and the functions must read only
+        values that nothing changes afterwards (fresh objects of that tick). Without deferred
+        mode it all runs at once."""
         t_ns = int(round(t_s * 1e9))
         if self._pending is None:
             for topic, obj in build():
+                if callable(obj):
+                    obj = obj()
                 self._add(self._channel(topic, obj), t_ns, encode_message(obj))
         else:
             self._pending.append((_BUILD, t_ns, build))
@@ -196,9 +200,9 @@ class McapLog:
         were stored; returns how many were stored. A control loop calls this while it waits
         for its next input, with ``stop`` saying that the input is there: the log then never
         delays a tick by more than a few messages (~10 µs each; a chunk's compression, ~0.1 ms
-        at the default chunk size, when one closes it; a write_later builder's run). Memory stays bounded: beyond
-        ``max_backlog`` waiting messages the log catches up whatever ``stop()`` says (a loop
-        that never waits long enough pays then in latency, not in memory)."""
+        at the default chunk size, when one closes it; a write_later record's building).
+        Memory stays bounded: beyond ``max_backlog`` waiting messages the log catches up whatever
+        ``stop()`` says (a loop that never waits long enough pays then in latency, not in memory)."""
         q = self._pending
         if q is None:
             return 0
@@ -214,6 +218,8 @@ class McapLog:
                 continue
             if cid == _RECORD:
                 topic, obj = data
+                if callable(obj):
+                    obj = obj()
                 cid, data = self._channel(topic, obj), encode_message(obj)
             self._add(cid, t_ns, data)
             n += 1

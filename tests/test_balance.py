@@ -413,7 +413,7 @@ def test_log_records_built_a_tick_later_equal_those_built_at_once() -> None:
         jt = twin.step_command(st)
         np.testing.assert_array_equal(jt.t_ff, jc.t_ff)
         if later is not None:
-            built = later()  # the previous tick's, after this tick's step_command
+            built = {k: (v() if callable(v) else v) for k, v in later.items()}  # after this step_command
             assert built.keys() == prev.keys()
             for topic, rec in prev.items():
                 a, b = dict(built[topic]), dict(rec)
