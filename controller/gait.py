@@ -639,34 +639,44 @@ def advance(cfg: GaitConfig, s: GaitState, ev: ScheduleEvents, pegs: tuple[Peg, 
 
 
 def swing_point(cfg: GaitConfig, s: GaitState, leg: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """World position [m] and velocity [m/s] of a lifted foot centre at time dt into the phase."""
+    """World position [m] and velocity [m/s] of a lifted foot centre at time dt into the phase.
+
+    Per coordinate in Python floats (a tick's dozen numpy operations on 3-vectors cost more
+    than the arithmetic; the same operations in the same order, so the same values)."""
     sc = cfg.schedule
     assert s.step is not None and s.lift_world is not None
-    up = np.array([0.0, 0.0, sc.lift_height_m])
-    p0 = s.lift_world[leg]
-    tgt = s.step.target_of(leg)
-    top0 = p0 + up
-    top1 = np.array([tgt[0], tgt[1], max(float(top0[2]), float(tgt[2]) + sc.lift_height_m)])
+    h = sc.lift_height_m
+    p0x, p0y, p0z = s.lift_world[leg].tolist()
+    tx, ty, tz = s.step.target_of(leg).tolist()
+    t0z = p0z + h  # top0 = p0 + (0, 0, h)
+    t1z = max(t0z, tz + h)  # top1 = (tx, ty, max(top0_z, tz + h))
     if s.phase == Phase.LIFT:
         sig = dt / sc.lift_s
-        return p0 + smoothstep(sig) * up, smoothstep_rate(sig) / sc.lift_s * up
+        a, r = smoothstep(sig), smoothstep_rate(sig) / sc.lift_s
+        return np.array([p0x + a * 0.0, p0y + a * 0.0, p0z + a * h]), np.array([r * 0.0, r * 0.0, r * h])
     if s.phase == Phase.HOLD:
         t_tr = cfg.transfer_frac * sc.hold_s
         sig = dt / t_tr
-        return top0 + smoothstep(sig) * (top1 - top0), smoothstep_rate(sig) / t_tr * (top1 - top0)
+        a, r = smoothstep(sig), smoothstep_rate(sig) / t_tr
+        dx, dy, dz = tx - p0x, ty - p0y, t1z - t0z
+        return np.array([p0x + a * dx, p0y + a * dy, t0z + a * dz]), np.array([r * dx, r * dy, r * dz])
     # LOWER: cubic Hermite to the approach point, at rest at the top, arriving at the touchdown speed.
-    b = tgt + np.array([0.0, 0.0, sc.touchdown_approach_m])
+    bz = tz + sc.touchdown_approach_m  # b = target + (0, 0, approach)
     if dt < sc.lower_s:
         sig = dt / sc.lower_s
-        m1 = np.array([0.0, 0.0, -sc.touchdown_speed_m_s * sc.lower_s])
+        m1z = -sc.touchdown_speed_m_s * sc.lower_s
         s2, s3 = sig * sig, sig * sig * sig
-        p = top1 + (3.0 * s2 - 2.0 * s3) * (b - top1) + (s3 - s2) * m1
-        v = ((6.0 * sig - 6.0 * s2) * (b - top1) + (3.0 * s2 - 2.0 * sig) * m1) / sc.lower_s
+        hp, hm = 3.0 * s2 - 2.0 * s3, s3 - s2
+        vp, vm = 6.0 * sig - 6.0 * s2, 3.0 * s2 - 2.0 * sig
+        dx, dy, dz = (tx + 0.0) - tx, (ty + 0.0) - ty, bz - t1z  # b − top1 (top1's x, y are the target's)
+        p = np.array([tx + hp * dx + hm * 0.0, ty + hp * dy + hm * 0.0, t1z + hp * dz + hm * m1z])
+        v = np.array([(vp * dx + vm * 0.0) / sc.lower_s, (vp * dy + vm * 0.0) / sc.lower_s,
+                      (vp * dz + vm * m1z) / sc.lower_s])
         return p, v
     depth_max = sc.touchdown_approach_m + sc.lower_extra_m
     depth = min(sc.touchdown_speed_m_s * (dt - sc.lower_s), depth_max)
     v = np.array([0.0, 0.0, 0.0 if depth >= depth_max else -sc.touchdown_speed_m_s])
-    return b - np.array([0.0, 0.0, depth]), v
+    return np.array([tx - 0.0, ty - 0.0, bz - depth]), v
 
 
 def plan(cfg: GaitConfig, s: GaitState, ev: ScheduleEvents) -> PhasePlan:

@@ -476,3 +476,50 @@ def test_closed_loop_full_peg_course() -> None:
     res = walk([], sc.duration_s)
     print("course:", {k: v for k, v in res.items() if k not in ("touchdowns", "phases")})
     _check_walk(res, sc.pegs.steps)
+
+
+def _swing_point_reference(cfg: GaitConfig, s, leg: int, dt: float):  # type: ignore[no-untyped-def]
+    """gait.swing_point's trajectory written with numpy 3-vectors (its earlier form)."""
+    sc = cfg.schedule
+    up = np.array([0.0, 0.0, sc.lift_height_m])
+    p0 = s.lift_world[leg]
+    tgt = s.step.target_of(leg)
+    top0 = p0 + up
+    top1 = np.array([tgt[0], tgt[1], max(float(top0[2]), float(tgt[2]) + sc.lift_height_m)])
+    if s.phase == Phase.LIFT:
+        sig = dt / sc.lift_s
+        return p0 + gait.smoothstep(sig) * up, gait.smoothstep_rate(sig) / sc.lift_s * up
+    if s.phase == Phase.HOLD:
+        t_tr = cfg.transfer_frac * sc.hold_s
+        sig = dt / t_tr
+        return top0 + gait.smoothstep(sig) * (top1 - top0), gait.smoothstep_rate(sig) / t_tr * (top1 - top0)
+    b = tgt + np.array([0.0, 0.0, sc.touchdown_approach_m])
+    if dt < sc.lower_s:
+        sig = dt / sc.lower_s
+        m1 = np.array([0.0, 0.0, -sc.touchdown_speed_m_s * sc.lower_s])
+        s2, s3 = sig * sig, sig * sig * sig
+        p = top1 + (3.0 * s2 - 2.0 * s3) * (b - top1) + (s3 - s2) * m1
+        v = ((6.0 * sig - 6.0 * s2) * (b - top1) + (3.0 * s2 - 2.0 * sig) * m1) / sc.lower_s
+        return p, v
+    depth_max = sc.touchdown_approach_m + sc.lower_extra_m
+    depth = min(sc.touchdown_speed_m_s * (dt - sc.lower_s), depth_max)
+    v = np.array([0.0, 0.0, 0.0 if depth >= depth_max else -sc.touchdown_speed_m_s])
+    return b - np.array([0.0, 0.0, depth]), v
+
+
+def test_swing_point_in_floats_is_the_vector_formula_bit_for_bit() -> None:
+    rng = np.random.default_rng(4)
+    cfg = GaitConfig()
+    for phase in (Phase.LIFT, Phase.HOLD, Phase.LOWER):
+        for k in range(400):
+            legs = (1, 2) if k % 2 else (0, 3)
+            step = gait.StepPlan.__new__(gait.StepPlan)
+            object.__setattr__(step, "legs", legs)
+            object.__setattr__(step, "target_world", rng.uniform(-0.5, 0.5, (2, 3)))
+            s = replace(gait.initial_state(0.0), phase=phase, step=step, lift_world=rng.uniform(-0.5, 0.5, (4, 3)))
+            dt = float(rng.uniform(0.0, 12.0))
+            for leg in legs:
+                p, v = gait.swing_point(cfg, s, leg, dt)
+                p_ref, v_ref = _swing_point_reference(cfg, s, leg, dt)
+                np.testing.assert_array_equal(p, p_ref)
+                np.testing.assert_array_equal(v, v_ref)
