@@ -83,13 +83,13 @@ class _ArrivalClockLink(ControllerLink):
 
 def _tick_records(
     msg: wire.State, payload: bytes, seq: int, cmd_payload: bytes, jc: JointCommand, lat_us: float, cpu_us: float,
-    decisions: list, footholds: bytes | None, records: dict[str, dict | Callable[[], dict]],
+    faults: list[dict], footholds: bytes | None, records: dict[str, dict | Callable[[], dict]],
 ) -> list[tuple[str, dict | Callable[[], dict]]]:
     """One tick's log records, in the order they are stored: /fault decisions, new footholds,
     the state and the command (decoded values and raw wire bytes), the tick's timing, then the
     controller's own records (:meth:`Controller.take_log_later`); the costly ones as functions
     that build them (McapLog.write_later builds each in its turn)."""
-    out: list[tuple[str, dict | Callable[[], dict]]] = [("/fault", d.to_log()) for d in decisions]
+    out: list[tuple[str, dict | Callable[[], dict]]] = [("/fault", rec) for rec in faults]
     if footholds is not None:
         out.append(("/footholds", {"raw": footholds.decode()}))
     out.append(("/lowstate", partial(_lowstate_record, msg, payload)))
@@ -238,9 +238,10 @@ def run_controller(opts: ControllerOptions) -> dict:
                 overruns += 1
             ticks += 1
             t = ctrl.t
-            for d in decisions:
+            fault_recs = [d.to_log() for d in decisions]
+            for d, rec in zip(decisions, fault_recs, strict=True):
                 if d.rule != "hold" and len(fault_log) < FAULT_LOG_MAX:
-                    fault_log.append(d.to_log())
+                    fault_log.append(rec)
             ctrl.after_command()  # the work the command did not wait for
             records = ctrl.take_log_later()
             if log is not None:
@@ -252,7 +253,7 @@ def run_controller(opts: ControllerOptions) -> dict:
                     t,
                     partial(
                         _tick_records, msg, payload, seq, cmd_payload, jc, lat_us, (c_sent - c_recv) * 1e6,
-                        decisions, new_footholds, records,
+                        fault_recs, new_footholds, records,
                     ),
                 )
             if opts.duration_s is not None and t >= opts.duration_s - 1e-9:
