@@ -72,3 +72,29 @@ def prompt_threads(interval_s: float = 1e-4) -> None:
     import sys
 
     sys.setswitchinterval(interval_s)
+
+
+#: ``prctl`` option of ``<linux/prctl.h>``: the process's timer slack [ns].
+_PR_SET_TIMERSLACK = 29
+
+
+def precise_timers(slack_ns: int = 1) -> bool:
+    """Ask Linux to wake this thread's timed waits within ``slack_ns`` of their deadline.
+
+    A normal thread's timer slack is 50 µs: the kernel may defer a ``time.sleep`` or ``select``
+    timeout by that much to batch wake-ups, so a 1 ms sleep here overshot by ~75 µs median and
+    ~95 µs p99, against ~20 / ~50 µs at 1 ns (measured on this project's 2-core machine). A loop
+    that keeps a 2 ms tick can then sleep closer to its deadline and spin less. The slack is set
+    for the calling thread and inherited by threads it starts later. Returns False where it
+    cannot be set (not Linux); nothing else changes then.
+    """
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return int(libc.prctl(_PR_SET_TIMERSLACK, int(slack_ns), 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False

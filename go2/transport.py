@@ -68,6 +68,7 @@ __all__ = [
     "measure_rtt",
     "resolve_can_interface",
     "split_records",
+    "udp_multicast_port",
 ]
 
 # --- wire framing constants (WIRE.md); defined here so this module does not depend on go2.wire ---
@@ -116,8 +117,9 @@ class LinkConfig:
         else ``udp_multicast``.
     can_channel: SocketCAN interface name, or for udp_multicast a multicast group address; a
         name that is not an IP address falls back to the group 239.74.163.2.
-    can_port: UDP port of the udp_multicast bus (not part of the brief's API; added so that
-        independent runs and tests do not share a bus).
+    can_port: UDP port of the udp_multicast bus's states; its commands use ``can_port + 1``
+        (:func:`udp_multicast_port`). Not part of the brief's API; added so that independent
+        runs and tests do not share a bus.
     """
 
     transport: Transport = "zenoh"
@@ -162,8 +164,11 @@ class LinkConfig:
             raise TransportError("LinkConfig.connect=(): allowed at least one endpoint")
         if self.zenoh_mode == "peer" and not self.sim_listen:
             raise TransportError("LinkConfig.sim_listen=(): allowed at least one endpoint in peer mode")
-        if not isinstance(self.can_port, int) or not 1 <= self.can_port <= 65535:
-            raise TransportError(f"LinkConfig.can_port={self.can_port!r}: allowed an integer in 1..65535")
+        if not isinstance(self.can_port, int) or not 1 <= self.can_port <= 65534:
+            raise TransportError(
+                f"LinkConfig.can_port={self.can_port!r}: allowed an integer in 1..65534 "
+                "(udp_multicast carries commands on can_port + 1)"
+            )
         if not isinstance(self.can_channel, str) or not self.can_channel:
             raise TransportError(f"LinkConfig.can_channel={self.can_channel!r}: allowed a non-empty string")
 
@@ -476,34 +481,96 @@ def _can() -> Any:
     return can
 
 
-def _open_can_bus(cfg: LinkConfig) -> can.BusABC:
+CanDirection = Literal["state", "cmd"]
+
+
+def udp_multicast_port(cfg: LinkConfig, direction: CanDirection) -> int:
+    """The UDP port that carries ``direction``'s frames on a udp_multicast bus: states (simulator
+    → controller) on ``can_port``, commands (controller → simulator) on ``can_port + 1``.
+
+    A SocketCAN socket does not receive the frames it sent itself (python-can's
+    ``receive_own_messages`` is off). A udp_multicast bus does: multicast loopback, which two
+    processes on one host need, hands every datagram to every member of the group, its sender
+    included. On one port each side would read, frame by frame, everything it sent the tick
+    before (18 state frames in the simulator, 14 command frames in the controller: ~15 µs each
+    in python-can, on the path from one state to its command). One port per direction keeps
+    SocketCAN's view: each side reads only the other's frames. A sniffer opens both.
+    """
+    return cfg.can_port + (1 if direction == "cmd" else 0)
+
+
+def _open_can_bus(cfg: LinkConfig, direction: CanDirection = "state", *, send_only: bool = False) -> can.BusABC:
+    """A python-can bus for ``direction``'s frames (on SocketCAN the one bus carries both).
+
+    send_only (udp_multicast): the bus is only sent on; it leaves the multicast group, so the
+    kernel does not queue its own frames back to it (nothing would read them).
+    """
     iface, channel = resolve_can_interface(cfg)
+    port = udp_multicast_port(cfg, direction)
     try:
         if iface == "udp_multicast":
-            bus = _can().Bus(interface="udp_multicast", channel=channel, port=cfg.can_port, fd=False)
-            # A bigger socket buffer absorbs bursts while the process is busy (private attribute of
-            # python-can's bus; skipped if it moves).
+            bus = _can().Bus(interface="udp_multicast", channel=channel, port=port, fd=False)
+            # Private attribute of python-can's bus; both tweaks are skipped if it moves.
             sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
             if sock is not None:
                 with contextlib.suppress(OSError):
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _CAN_RCVBUF_BYTES)
+                    if send_only:
+                        _leave_group(sock, channel)
+                    else:
+                        # A bigger socket buffer absorbs bursts while the process is busy.
+                        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _CAN_RCVBUF_BYTES)
             return bus
         return _can().Bus(interface="socketcan", channel=channel, receive_own_messages=False, fd=False)
     except Exception as exc:
         raise TransportError(
             f"can: cannot open interface {iface!r} channel {channel!r}"
-            f"{f' port {cfg.can_port}' if iface == 'udp_multicast' else ''}: {_one_line(exc)}"
+            f"{f' port {port}' if iface == 'udp_multicast' else ''}: {_one_line(exc)}"
         ) from None
 
 
+#: Linux socket options (``<linux/in.h>``, ``<linux/in6.h>``) the socket module may not name:
+#: 0 limits a socket's multicast to the groups it joined itself.
+_IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
+_IPV6_MULTICAST_ALL = getattr(socket, "IPV6_MULTICAST_ALL", 29)
+
+
+def _leave_group(sock: socket.socket, group: str) -> None:
+    """Stop ``sock`` receiving ``group``: drop the membership python-can took, and (Linux) the
+    default that still hands a socket bound to the group's port every group any socket joined."""
+    if ":" in group:
+        mreq6 = socket.inet_pton(socket.AF_INET6, group) + struct.pack("@I", 0)
+        sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_LEAVE_GROUP, mreq6)
+        if sys.platform.startswith("linux"):
+            sock.setsockopt(socket.IPPROTO_IPV6, _IPV6_MULTICAST_ALL, 0)
+    else:
+        mreq = socket.inet_aton(group) + struct.pack("@I", socket.INADDR_ANY)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, mreq)
+        if sys.platform.startswith("linux"):
+            sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+
+
 class _CanSide:
-    """A python-can bus that sends payloads frame by frame and assembles received messages."""
+    """A python-can bus that sends payloads frame by frame and assembles received messages.
+
+    On udp_multicast, a receive bus on the port of the direction it reads and a send-only bus on
+    the other (:func:`udp_multicast_port`); on SocketCAN one bus does both.
+    """
 
     def __init__(self, cfg: LinkConfig, rx_header: int) -> None:
-        self.bus = _open_can_bus(cfg)
+        rx_dir: CanDirection = "state" if rx_header == CAN_ID_STATE_HEADER else "cmd"
+        tx_dir: CanDirection = "cmd" if rx_dir == "state" else "state"
+        self.bus = _open_can_bus(cfg, rx_dir)
+        self._tx_bus = self.bus
+        if resolve_can_interface(cfg)[0] == "udp_multicast":
+            try:
+                self._tx_bus = _open_can_bus(cfg, tx_dir, send_only=True)
+            except BaseException:
+                _shutdown_bus(self.bus)
+                raise
         self.assembler = CanAssembler(rx_header=rx_header)
         self._ready: deque[bytes] = deque()
-        self._finalizer = weakref.finalize(self, _shutdown_bus, self.bus)
+        buses = (self.bus,) if self._tx_bus is self.bus else (self.bus, self._tx_bus)
+        self._finalizer = weakref.finalize(self, _shutdown_buses, buses)
 
     def send(self, payload: bytes) -> None:
         for can_id, data in split_records(payload):
@@ -515,7 +582,7 @@ class _CanSide:
                 is_fd=False,
             )
             try:
-                self.bus.send(msg)
+                self._tx_bus.send(msg)
             except _can().CanError as exc:
                 raise TransportError(f"can: send of frame {can_id:#x} failed: {_one_line(exc)}") from None
 
@@ -546,6 +613,15 @@ class _CanSide:
                 self._take(msg)
         return self._ready.popleft()
 
+    def take_until(self, deadline: float) -> None:
+        """Read frames as they arrive until ``deadline`` (``time.monotonic()``), keeping whole
+        messages for the next :meth:`recv` or :meth:`drain`: a loop that waits for its tick
+        reads the other side's frames while they come, not all at once when the tick starts."""
+        while (remaining := deadline - time.monotonic()) > 0.0:
+            msg = self._recv_frame(remaining)
+            if msg is not None:
+                self._take(msg)
+
     def poll(self) -> bool:
         """Take the frames already received (never blocks); True when a whole message is ready."""
         while not self._ready and (msg := self._recv_frame(0.0)) is not None:
@@ -569,6 +645,11 @@ class _CanSide:
 def _shutdown_bus(bus: can.BusABC) -> None:
     with contextlib.suppress(Exception):
         bus.shutdown()
+
+
+def _shutdown_buses(buses: tuple[can.BusABC, ...]) -> None:
+    for bus in buses:
+        _shutdown_bus(bus)
 
 
 # ==========================================================================================
@@ -716,6 +797,17 @@ class SimLink(_Link):
     def drain_commands(self) -> list[bytes]:
         """Every command payload pending, oldest first; never blocks."""
         return self._drain()
+
+    def wait(self, timeout_s: float) -> None:
+        """Let ``timeout_s`` [s] pass, receiving meanwhile: on CAN the command frames are read as
+        they arrive (otherwise all of a command's 14 frames would be read when the loop next
+        drains); on Zenoh the receive thread does that anyway and this sleeps."""
+        self._check_open()
+        t = _check_timeout(timeout_s)
+        if self._can is not None:
+            self._can.take_until(time.monotonic() + t)
+        else:
+            time.sleep(t)
 
     def publish_truth(self, payload: bytes) -> None:
         """Publish ground truth JSON bytes on ``<prefix>/sim/truth`` (always Zenoh)."""

@@ -23,7 +23,7 @@ import orjson
 from go2 import wire
 from go2.constants import CONTROL_DT
 from go2.mcaplog import McapLog
-from go2.procinfo import StopOnSignals, peak_rss_mb, prompt_threads, quiet_gc
+from go2.procinfo import StopOnSignals, peak_rss_mb, precise_timers, prompt_threads, quiet_gc
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink, fault_config_for
 from sim_server.sim import Go2Sim
@@ -35,6 +35,11 @@ FOOTHOLDS_PERIOD_S = 0.1
 #: cores the physics otherwise competed with that wake-up: deadline misses 0.075 -> 0.034 on a
 #: 10 s vbl hold). The step still has ~1.5 ms before the next tick.
 REALTIME_YIELD_S = 2e-4
+#: [s] realtime: the last stretch before a tick that the simulator spins instead of sleeping
+#: (a sleep overshoots by ~75 µs median and ~95 µs p99 at Linux's default timer slack, ~20 / ~50 µs
+#: with :func:`precise_timers`); the spin gives the GIL away on every turn.
+REALTIME_SPIN_S = 2e-4
+REALTIME_SPIN_PRECISE_S = 1e-4
 
 
 @dataclass(frozen=True)
@@ -148,7 +153,8 @@ def run_sim(opts: SimOptions) -> SimResult:
                     sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop
                 )
             else:
-                state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop)
+                spin_s = REALTIME_SPIN_PRECISE_S if precise_timers() else REALTIME_SPIN_S
+                state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop, spin_s)
             if stop.flag:
                 reason = "signal"
         elif stop.flag:
@@ -204,7 +210,7 @@ def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop) -> 
     return state
 
 
-def _realtime_loop(sim, link, rx, publish, state, duration, stop) -> wire.State:  # type: ignore[no-untyped-def]
+def _realtime_loop(sim, link, rx, publish, state, duration, stop, spin_s=REALTIME_SPIN_S) -> wire.State:  # type: ignore[no-untyped-def]
     """Hardware timing. The state of tick k goes out at its own wall time T_k (not before: it
     would be a state from the future); the physics of [t_k, t_k+1] runs at once with the command
     in force, while the controller works on state k. At T_k+1 the newest command is applied for
@@ -226,15 +232,18 @@ def _realtime_loop(sim, link, rx, publish, state, duration, stop) -> wire.State:
             sim.counters.overruns += 1
             t0 = time.perf_counter() - k * CONTROL_DT + CONTROL_DT
             target = t0 + k * CONTROL_DT
-        # Sleep most of the way, then spin: time.sleep overshoots by ~50-100 µs. The spin gives
-        # the GIL away on every turn, so a command arriving now reaches the queue (Zenoh's receive
-        # thread needs the GIL to run its callback) before the drain below.
+        # Sleep most of the way, then spin the last spin_s: a sleep overshoots (REALTIME_SPIN_S).
+        # The spin gives the GIL away on every turn, so a command arriving now reaches the queue
+        # (Zenoh's receive thread needs the GIL to run its callback) before the drain below.
         while True:
             now = time.perf_counter()
             rem = target - now
             if rem <= 0:
                 break
-            time.sleep(rem - 2e-4 if rem > 3e-4 else 0)
+            if rem > spin_s + 1e-4:
+                link.wait(rem - spin_s)  # over CAN the command frames are read as they come
+            else:
+                time.sleep(0)
         # The state first, then the commands: what arrived by now is what the motors take.
         drained = link.drain_commands()
         publish(nxt, nxt_payload)

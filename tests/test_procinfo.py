@@ -22,3 +22,19 @@ def test_peak_rss_of_a_child_is_its_own_not_the_parents() -> None:
     child = float(out.stdout)
     assert 5 < child < 150, child  # a bare interpreter with numpy, far below the parent's 300 MiB
     del big
+
+
+def test_precise_timers_sets_the_threads_timer_slack() -> None:
+    # Read back with prctl(PR_GET_TIMERSLACK) in a child, so this test process keeps its own.
+    code = (
+        "import ctypes, sys; from go2.procinfo import precise_timers\n"
+        "linux = sys.platform.startswith('linux')\n"
+        "get = (lambda: ctypes.CDLL(None).prctl(30, 0, 0, 0, 0)) if linux else (lambda: -1)\n"
+        "before = get(); ok = precise_timers(1000); print(ok, before, get())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    ok, before, after = out.stdout.split()
+    if not sys.platform.startswith("linux"):
+        assert ok == "False"
+        return
+    assert ok == "True" and after == "1000", (before, out.stdout)

@@ -135,6 +135,11 @@ class _InstantController:
             assert wire.decode_state(payload).seq == state.seq
         self.published.append((time.perf_counter(), state))
 
+    def wait(self, timeout_s: float) -> None:
+        import time
+
+        time.sleep(timeout_s)
+
     def drain_commands(self) -> list[bytes]:
         if len(self.published) < self.lag:
             return []

@@ -36,6 +36,7 @@ from go2.transport import (
     measure_rtt,
     resolve_can_interface,
     split_records,
+    udp_multicast_port,
 )
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -133,6 +134,7 @@ def test_sizes_of_test_messages_match_wire() -> None:
         ({"connect": ["tcp/127.0.0.1:1"]}, "connect"),
         ({"can_interface": "pcan"}, "can_interface"),
         ({"can_port": 0}, "can_port"),
+        ({"can_port": 65535}, "can_port"),  # commands travel on can_port + 1
     ],
 )
 def test_link_config_refuses_bad_fields(kw: dict[str, object], needle: str) -> None:
@@ -378,11 +380,54 @@ def test_can_udp_multicast_state_and_command_cross_intact() -> None:
             assert ctrl.recv_state(2.0) == state_msg(k)
             ctrl.send_command(cmd_msg(k))
             assert sim.recv_command(2.0) == cmd_msg(k)
-        # Each side hears its own frames on udp_multicast and ignores them as the other direction.
+        # One port per direction: neither side reads its own frames back (as on SocketCAN).
         assert sim.drain_commands() == [] and ctrl.drain_states() == []
         cs, cc = ctrl.can_counters, sim.can_counters
-        assert cs["other"] >= 5 * 14 and cs["incomplete"] == 0 and cs["orphan"] == 0
-        assert cc["other"] >= 5 * 18 and cc["incomplete"] == 0
+        assert cs["other"] == 0 and cs["incomplete"] == 0 and cs["orphan"] == 0
+        assert cc["other"] == 0 and cc["incomplete"] == 0
+
+
+def test_can_udp_multicast_one_port_per_direction_as_a_sniffer_sees_it() -> None:
+    cfg = _can_cfg()
+    assert (udp_multicast_port(cfg, "state"), udp_multicast_port(cfg, "cmd")) == (cfg.can_port, cfg.can_port + 1)
+    with SimLink(cfg) as sim, ControllerLink(cfg) as ctrl:
+        sniff = {d: _open_can_bus(cfg, d) for d in ("state", "cmd")}  # type: ignore[arg-type]
+        try:
+            sim.send_state(state_msg(7))
+            ctrl.send_command(cmd_msg(7))
+            assert ctrl.recv_state(2.0) == state_msg(7) and sim.recv_command(2.0) == cmd_msg(7)
+            for d, n_frames, first_id in (("state", 18, CAN_ID_STATE_HEADER), ("cmd", 14, CAN_ID_CMD_HEADER)):
+                ids = []
+                while (m := sniff[d].recv(0.5)) is not None:
+                    ids.append(m.arbitration_id)
+                assert len(ids) == n_frames and ids[0] == first_id and ids[-1] == CAN_ID_CRC, (d, ids)
+        finally:
+            for bus in sniff.values():
+                bus.shutdown()
+
+
+def test_can_sim_wait_reads_command_frames_as_they_arrive() -> None:
+    # SimLink.wait lets time pass and reads the frames that come meanwhile, so the drain at the
+    # next tick finds whole commands instead of reading 14 frames then.
+    cfg = _can_cfg()
+    with SimLink(cfg) as sim, ControllerLink(cfg) as ctrl:
+        ctrl.send_command(cmd_msg(3))
+        t0 = time.monotonic()
+        sim.wait(0.2)
+        assert time.monotonic() - t0 >= 0.2
+        assert sim.can_counters["frames"] == 14  # read during the wait
+        assert sim.drain_commands() == [cmd_msg(3)]
+        assert sim.can_counters["frames"] == 14
+        with pytest.raises(TransportError, match="timeout_s"):
+            sim.wait(-1.0)
+
+
+def test_zenoh_sim_wait_sleeps() -> None:
+    cfg = _zenoh_cfg()
+    with SimLink(cfg) as sim:
+        t0 = time.monotonic()
+        sim.wait(0.05)
+        assert time.monotonic() - t0 >= 0.05
 
 
 def test_can_foreign_frames_and_incomplete_message() -> None:
