@@ -398,11 +398,14 @@ class BalanceController:
     def after_command(self) -> bool:
         """The tick's work that its command does not wait for; call it once the command is out.
 
-        The periodic Riccati re-solve, one sign-iteration step per teacher tick
-        (:class:`SignRiccati`), on the model the tick noted: every ``riccati_every`` ticks a solve
-        starts from that tick's A, B; when it converges (~9 ticks later) its P and the J⁻¹R_dᵀ of
-        its start replace the held ones, for the next tick's QP. A failed re-solve keeps the
-        previous P. Returns whether P was replaced. A tick without a call leaves its model noted
+        The periodic Riccati re-solve, one piece per teacher tick (:class:`SignRiccati`: a
+        sign-iteration step, or P and its checks), on the model the tick noted: every
+        ``riccati_every`` ticks a call builds that tick's A, B and the solve, the next ones step
+        it; when it is done (~11 ticks later) its P and the J⁻¹R_dᵀ of its start replace the held
+        ones, for the next tick's QP. A call takes ~0.08-0.12 ms median, ~0.2 ms p99 (replayed on
+        this project's machine; a solve's start and finish took ~0.33 ms each in one piece), so this
+        work, off the command's path, seldom still runs when the next state comes. A failed
+        re-solve keeps the previous P. Returns whether P was replaced. A tick without a call leaves its model noted
         until the next tick replaces it (nothing else waits for it)."""
         model, self.mem.refresh_model = self.mem.refresh_model, None
         if model is None:
@@ -422,6 +425,7 @@ class BalanceController:
             mem.riccati_job = job
             mem.riccati_job_JiRt = inertia_map(I_com_world, R_d)
             mem.ticks_since_riccati = 0
+            return False  # the model is this call's work; the sign iteration starts at the next
         try:
             if not job.step():
                 return False

@@ -152,7 +152,11 @@ def vbl_matrices(
     A[E_P, E_V] = np.eye(3)
     A[E_R, E_W] = np.eye(3)
     A[E_W, E_P] = JiRt @ hat(f.sum(axis=0))
-    tau_d_world = np.cross(r, f).sum(axis=0)
+    # Σ rᵢ × fᵢ by components: np.cross's own arithmetic (so the same bits) without its ~90 µs of
+    # argument handling, the most of this function's time.
+    rx, ry, rz = r.T
+    fx, fy, fz = f.T
+    tau_d_world = np.array([(ry * fz - rz * fy).sum(), (rz * fx - rx * fz).sum(), (rx * fy - ry * fx).sum()])
     A[E_W, E_R] = J_inv @ hat(R_d.T @ tau_d_world)
     B = np.zeros((N_E, 3 * n))
     for i in range(n):
@@ -200,38 +204,53 @@ def riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.nd
 
 
 class SignRiccati:
-    """The same CARE solved by the matrix sign function of its Hamiltonian, one Newton step at a time.
+    """The same CARE solved by the matrix sign function of its Hamiltonian, one bounded piece at a time.
 
     ``scipy.linalg.solve_continuous_are`` takes ~0.9 ms for the 12-state model (a QZ decomposition
     with Python around it); one determinant-scaled Newton step of the sign iteration
-    Z ← ½(cZ + (cZ)⁻¹) on the 24 × 24 Hamiltonian H = [[A, −BR⁻¹Bᵀ], [−Q, −Aᵀ]] takes ~35 µs, and
-    ~8 of them converge. The controller spreads them over consecutive ticks (:meth:`step` once
-    per tick), so no tick carries a whole solve; :meth:`solve` runs them all at once (support
-    changes, the first tick). sign(H) = W gives P from [W₁₂; W₂₂ + I] P = −[W₁₁ + I; W₂₁]
-    (Roberts 1971; Byers 1987 for the scaling). The result passes the same checks as
-    :func:`riccati` (finite, closed loop Hurwitz) or :meth:`step` raises VblError.
+    Z ← ½(cZ + (cZ)⁻¹) on the 24 × 24 Hamiltonian H = [[A, −BR⁻¹Bᵀ], [−Q, −Aᵀ]] takes ~35-80 µs, and
+    ~8 of them converge. The controller spreads the work over consecutive ticks (:meth:`step` once
+    per tick), so no tick carries much of a solve: the constructor only keeps its arguments, the
+    first step also builds H, and once the iteration has converged one step recovers P (a least
+    squares solve) and one more checks it (an eigenvalue solve): ~150 µs each, as much as two
+    Newton steps, so each gets a tick of its own. :meth:`solve`
+    runs all the steps at once (support changes, the first tick) and gives the same P bit for bit.
+    sign(H) = W gives P from [W₁₂; W₂₂ + I] P = −[W₁₁ + I; W₂₁] (Roberts 1971; Byers 1987 for the
+    scaling). The result passes the same checks as :func:`riccati` (finite, closed loop Hurwitz)
+    or :meth:`step` raises VblError.
     """
 
     def __init__(self, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
                  tol: float = 1e-12, max_iter: int = 60) -> None:
-        n = A.shape[0]
-        self.A, self.B, self.R = A, B, R
-        G = B @ gesv.solve(R, B.T)
-        self._Z = np.block([[A, -G], [-Q, -A.T]])
-        self._n = n
+        self.A, self.B, self.Q, self.R = A, B, Q, R
+        self._n = A.shape[0]
+        self._Z: np.ndarray | None = None  # built by the first step
         self._tol = tol
         self._max_iter = max_iter
-        self.iterations = 0
+        self.iterations = 0  # Newton steps taken
         self._scale = True
         self._last_change = math.inf
+        self._converged = False  # the iteration is done; the next steps recover P, then check it
+        self._P_unchecked: np.ndarray | None = None
         self._done = False
         self.P: np.ndarray | None = None
 
     def step(self) -> bool:
-        """One Newton step of the sign iteration (and, at convergence, P). True when P is ready."""
+        """One piece of the solve: a Newton step of the sign iteration (the first builds H), or,
+        once it has converged, P and its checks. True when P is ready."""
         if self._done:
             return True
+        if self._converged:
+            if self._P_unchecked is None:
+                self._P_unchecked = self._recover_P()
+                return False
+            self._check(self._P_unchecked)
+            return True
         Z = self._Z
+        if Z is None:
+            A = self.A
+            G = self.B @ gesv.solve(self.R, self.B.T)
+            Z = self._Z = np.block([[A, -G], [-self.Q, -A.T]])
         try:
             Zi = gesv.inv(Z)
         except np.linalg.LinAlgError:
@@ -252,22 +271,25 @@ class SignRiccati:
         stalled = not self._scale and change < 1e-6 and change >= self._last_change
         self._last_change = change
         if change <= self._tol or stalled:
-            self._finish()
-            return True
+            self._converged = True
+            return False
         if not np.all(np.isfinite(Zn)) or self.iterations >= self._max_iter:
             raise VblError(f"riccati: sign iteration did not converge in {self.iterations} steps "
                            f"(last relative change {change:.2g})")
         return False
 
-    def _finish(self) -> None:
+    def _recover_P(self) -> np.ndarray:
         n, W = self._n, self._Z
+        assert W is not None
         eye = np.eye(n)
         M = np.vstack([W[:n, n:], W[n:, n:] + eye])
         N = -np.vstack([W[:n, :n] + eye, W[n:, :n]])
         P = np.linalg.lstsq(M, N, rcond=None)[0]
         if not np.all(np.isfinite(P)):
             raise VblError("riccati: P is not finite (needs a stabilisable (A, B))")
-        P = 0.5 * (P + P.T)
+        return 0.5 * (P + P.T)
+
+    def _check(self, P: np.ndarray) -> None:
         K = gesv.solve(self.R, self.B.T @ P)
         max_re = float(np.max(np.linalg.eigvals(self.A - self.B @ K).real))
         if not max_re < 0.0:

@@ -373,3 +373,18 @@ def test_sign_riccati_rejects_unstabilisable() -> None:
     Q, R = lqr_weights(1)
     with pytest.raises(VblError, match="riccati"):
         SignRiccati(A, B, Q, R).solve()
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 4))
+def test_vbl_matrices_moment_block_is_np_cross_bit_for_bit(seed: int, n: int) -> None:
+    # vbl_matrices sums r_i × f_i by components, not with np.cross: the same arithmetic, the same bits.
+    rng = np.random.default_rng(seed)
+    r = rng.normal(0.0, 0.3, (n, 3))
+    f = rng.normal(0.0, 40.0, (n, 3))
+    R_d = exp_so3(rng.normal(0.0, 0.5, 3))
+    inertia = np.diag(rng.uniform(0.05, 0.5, 3))
+    A, _ = vbl_matrices(12.0, inertia, R_d, r, f)
+    J_inv = np.linalg.inv(R_d.T @ inertia @ R_d)
+    ref = J_inv @ hat(R_d.T @ np.cross(r, f).sum(axis=0))
+    np.testing.assert_array_equal(A[E_W, E_R], ref)
