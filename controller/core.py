@@ -331,9 +331,13 @@ class Controller:
         return jc, self.take_log()
 
     def after_command(self) -> None:
-        """The last tick's work that its command does not wait for (the teacher's periodic Riccati
-        re-solve, :meth:`BalanceController.after_command`): a runner calls it once the command is
-        out, before :meth:`take_log`. Its results are used from the next tick on."""
+        """The last tick's work that its command does not wait for: the teacher's periodic Riccati
+        re-solve (:meth:`BalanceController.after_command`) and the estimator's covariance and gain
+        for the next update (:meth:`LegKalmanEstimator.prepare_next`). A runner calls it once the
+        command is out, before :meth:`take_log`; its results are used from the next tick on, and
+        a tick without it computes the same commands."""
+        if self.estimator is not None and self.mem.estimate is not None:
+            self.estimator.prepare_next()
         if self.teacher is None or not self.teacher.after_command():
             return
         qp = self._info.get("/qp")
