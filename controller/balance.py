@@ -19,13 +19,15 @@ Per tick (DESIGN.md "The mathematics" and the feasibility findings):
 4. A, B from ``vbl_matrices`` with r_i = contact point − CoM and the composite inertia about the
    CoM (A with every loaded foot's force, B with the support feet's columns); P from
    the Riccati equation, solved at once on the first tick and on a support change, and
-   otherwise re-solved every ``riccati_every`` ticks one sign-iteration step per tick
-   (:class:`controller.vbl.SignRiccati`: no tick carries a whole solve), on the teacher's ticks
+   otherwise re-solved every ``riccati_every`` ticks one piece per tick (the model, a
+   sign-iteration step, P, its check: :class:`controller.vbl.SignRiccati`; no tick carries a
+   whole solve), on the teacher's ticks
    only: a network's tick does not use P, and when the teacher takes over from a network P is
    solved at once from that tick's model. The periodic re-solve is not on the state-to-command
    path: the tick notes its model, and :meth:`BalanceController.after_command` (called once the
    command is out) starts or steps the solve, so a converged P is used from the next tick on
-   (it was ~90 µs a step and ~330 µs on a solve's first tick, right before the QP). Between solves B is
+   (it was ~90 µs a step and ~330 µs on a solve's first tick, right before the QP; ~0.1 ms a
+   piece now). Between solves B is
    rebuilt each tick from J⁻¹R_dᵀ cached at the solve's start (:func:`input_matrix`). Four feet
    use ``q_diag_four`` (stiffer CoM position), two feet ``q_diag`` (the findings' weights).
 5. δf from ``ForceQP.solve`` (or, in two-leg mode with a network for the pair, δu from the

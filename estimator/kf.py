@@ -29,6 +29,14 @@ precomputed (``_ContactSet``); F, B, Q stay set in the filter for the nominal pe
 ``inv`` hook calls LAPACK's gesv directly (:func:`go2.gesv.inv`); inputs are validated with one
 finiteness check; small products use ``ndarray.dot``. The arithmetic is that of the plain
 formulation, operation for operation, so results are bit-identical to it.
+
+The covariance and the gain need no measurement: :meth:`LegKalmanEstimator.prepare_next`
+(called by the controller once its command is out) runs filterpy's predict without input and
+its update with a zero innovation for the present contact set, and the next :meth:`update` only
+adds the input term and applies the prepared gain to its innovation, or undoes the prepared
+step and runs in full when the contact set or the period changed. Bit for bit the same again
+(``test_prepared_next_update_is_the_plain_update_bit_for_bit``); in-process replay of a balance
+log, two-leg tick p50 626 → 581 µs (the whole controller step).
 Measured on this project's shared 2-core machine on a recorded 30 881-tick balance run: alone
 (median per update, min of repeats) ≈ 98 µs against ≈ 175 µs for the plain version; inside the
 full controller replay (colder caches, mean) ≈ 140 µs against ≈ 220 µs, of which filterpy's update
