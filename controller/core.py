@@ -336,8 +336,8 @@ class Controller:
         for the next update (:meth:`LegKalmanEstimator.prepare_next`). A runner calls it once the
         command is out, before :meth:`take_log`; its results are used from the next tick on, and
         a tick without it computes the same commands."""
-        if self.estimator is not None and self.mem.estimate is not None:
-            self.estimator.prepare_next()
+        if self.estimator is not None:
+            self.estimator.prepare_next()  # nothing before the estimator's first update
         if self.teacher is None or not self.teacher.after_command():
             return
         qp = self._info.get("/qp")

@@ -33,7 +33,7 @@ formulation, operation for operation, so results are bit-identical to it.
 The covariance and the gain need no measurement: :meth:`LegKalmanEstimator.prepare_next`
 (called by the controller once its command is out) runs filterpy's predict without input and
 its update with a zero innovation for the present contact set, and the next :meth:`update` only
-adds the input term and applies the prepared gain to its innovation, or undoes the prepared
+adds the input term and applies the prepared gain to its innovation, or ignores the prepared
 step and runs in full when the contact set or the period changed. Bit for bit the same again
 (``test_prepared_next_update_is_the_plain_update_bit_for_bit``); in-process replay of a balance
 log, two-leg tick p50 626 → 581 µs (the whole controller step).
@@ -331,13 +331,12 @@ def _contact_set(mask: int, cfg: EstimatorConfig) -> _ContactSet:
 class _Prepared(NamedTuple):
     """The measurement-free half of the next update (:meth:`LegKalmanEstimator.prepare_next`).
 
-    mask: the contact set it assumed; x0, P0: the filter before (to undo); Fx: F·x; K: the gain;
-    P_post: P after predict and correction; P_next: after the swing feet's re-initialisation too.
+    mask: the contact set it assumed; Fx: F·x; K: the gain; P_post: P after predict and
+    correction; P_next: after the swing feet's re-initialisation too. The filter's own x and P
+    stay as the last update left them, so a step it was not prepared for just ignores it.
     """
 
     mask: int
-    x0: np.ndarray
-    P0: np.ndarray
     Fx: np.ndarray
     K: np.ndarray | None
     P_post: np.ndarray
@@ -534,8 +533,7 @@ class LegKalmanEstimator:
         prep, self._prepared = self._prepared, None
         nominal = abs(dt - self.dt) <= 1e-9
         if prep is not None and not (nominal and prep.mask == mask):
-            kf.x, kf.P = prep.x0, prep.P0  # not the step it was prepared for: undo it
-            prep = None
+            prep = None  # not the step it was prepared for: run in full
         # Predict with the world acceleration as input (F, B, Q set in the filter for dt = self.dt).
         if prep is not None:
             kf.x = prep.Fx + kf.B.dot(u)  # predict's ``dot(F, x) + dot(B, u)``, F·x done beforehand
@@ -575,7 +573,7 @@ class LegKalmanEstimator:
         nominal period. A control loop calls this once its command is out; the next update then
         only applies predict's input term and K to its innovation (~70 µs less on the way from
         a state to its command, measured on this project's machine). If that update has another
-        contact set or period, it undoes this and runs in full. Either way the results are those
+        contact set or period, it ignores this and runs in full. Either way the results are those
         of the plain update, bit for bit (the same operations in the same order)."""
         if not self._initialized or self._t is None:
             return False
@@ -597,7 +595,7 @@ class LegKalmanEstimator:
         P_post = kf.P
         P_next = P_post.take(cs.reinit_index) + cs.reinit_noise if cs.reinit_rows is not None else P_post
         kf.x, kf.P = x0, P0  # the filter stays as the last update left it until the next one
-        self._prepared = _Prepared(mask, x0, P0, Fx, K, P_post, P_next)
+        self._prepared = _Prepared(mask, Fx, K, P_post, P_next)
         return True
 
     def _update_contact(self, foot_force: np.ndarray) -> int:

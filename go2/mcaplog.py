@@ -173,13 +173,18 @@ class McapLog:
         mode it all runs at once."""
         t_ns = int(round(t_s * 1e9))
         if self._pending is None:
-            for topic, obj in build():
-                if callable(obj):
-                    obj = obj()
-                self._add(self._channel(topic, obj), t_ns, encode_message(obj))
+            for record in build():
+                self._add(*self._encode_record(record, t_ns))
         else:
             self._pending.append((_BUILD, t_ns, build))
             self._builders += 1
+
+    def _encode_record(self, record: tuple[str, Any], t_ns: int) -> tuple[int, int, bytes]:
+        """A write_later record ``(topic, message or function that returns it)`` as ``_add``'s arguments."""
+        topic, obj = record
+        if callable(obj):
+            obj = obj()
+        return self._channel(topic, obj), t_ns, encode_message(obj)
 
     def _add(self, cid: int, t_ns: int, data: bytes) -> None:
         seq = self._seq[cid] = self._seq[cid] + 1
@@ -217,10 +222,7 @@ class McapLog:
                 q.extendleft((_RECORD, t_ns, rec) for rec in reversed(list(data())))
                 continue
             if cid == _RECORD:
-                topic, obj = data
-                if callable(obj):
-                    obj = obj()
-                cid, data = self._channel(topic, obj), encode_message(obj)
+                cid, t_ns, data = self._encode_record(data, t_ns)
             self._add(cid, t_ns, data)
             n += 1
             if n % 8 == 0:

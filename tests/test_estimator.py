@@ -570,16 +570,16 @@ def test_filterpy_imported_without_scipy_stats_and_likelihood_still_works():
 def test_prepared_next_update_is_the_plain_update_bit_for_bit():
     # prepare_next does the measurement-free half of the next update ahead; every estimate and
     # the filter's x and P stay bit-identical to updates without it, through contact changes
-    # (where the prepared step is undone), an off-nominal period, and a state set in between.
+    # (where the prepared step is ignored), an off-nominal period, and a state set in between.
     truth = synthetic_run(1.2, seed=14, force=_stepping_force)
     plain = LegKalmanEstimator(EstimatorConfig(), DT, kinematics=IdentityKinematics())
     fast = LegKalmanEstimator(EstimatorConfig(), DT, kinematics=IdentityKinematics())
     assert not fast.prepare_next()  # nothing to prepare before the first update
-    used = undone = 0
+    used = ignored = 0
     t_shift = 0.0
     for k, m in enumerate(truth.meas):
         if k == 300:
-            t_shift = 0.5 * DT  # one longer step: the prepared nominal step must be undone
+            t_shift = 0.5 * DT  # one longer step: the prepared nominal step must be ignored
         m = {**m, "t": m["t"] + t_shift}
         if k == 450:
             s = plain.state
@@ -591,9 +591,9 @@ def test_prepared_next_update_is_the_plain_update_bit_for_bit():
             if prep.mask == fast._contact_mask and k != 300:
                 used += 1
             else:
-                undone += 1  # a contact change or the longer step
+                ignored += 1  # a contact change or the longer step
         for f in ("p_base_world", "v_base_world", "p_feet_world", "contact"):
             np.testing.assert_array_equal(getattr(e_f, f), getattr(e_p, f))
         np.testing.assert_array_equal(fast.state.P, plain.state.P)
         assert fast.prepare_next()
-    assert used > 400 and undone >= 5
+    assert used > 400 and ignored >= 5
