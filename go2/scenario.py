@@ -53,8 +53,11 @@ class ScenarioError(ValueError):
 
     @classmethod
     def at(cls, field_path: str, detail: str) -> ScenarioError:
-        """Error about one field: ``scenario field 'a.b': <detail>``."""
-        return cls(f"scenario field '{field_path}': {detail}", field_path, detail)
+        """Error about one field: ``scenario field 'a.b': <detail>``. A path with characters that
+        do not print (a YAML key may hold a newline) is shown escaped, so the message stays one
+        line; ``field`` keeps the path as it is."""
+        shown = field_path if field_path.isprintable() else repr(field_path)[1:-1]
+        return cls(f"scenario field '{shown}': {detail}", field_path, detail)
 
     def under(self, prefix: str) -> ScenarioError:
         """The same error with its field path below ``prefix`` (a field name or ``[i]``)."""

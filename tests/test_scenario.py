@@ -396,3 +396,15 @@ def test_course_property(
     )
     assert sc.terrain.friction == friction and sc.pegs.steps == steps and sc.seed == seed
     _check_course(sc, resolve_footholds(sc))
+
+
+def test_unknown_field_with_a_newline_in_its_name_is_one_line(tmp_path: Path) -> None:
+    # A quoted YAML key may hold a newline (found by tests/test_fuzz_loaders.py): the message shows
+    # it escaped, the error's field keeps it as it is.
+    path = tmp_path / "s.yaml"
+    path.write_text('"seed\\nx": 1\n')
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(str(path))
+    msg = str(info.value)
+    assert "\n" not in msg and "'seed\\nx'" in msg and "unknown field" in msg
+    assert info.value.field == "seed\nx"
