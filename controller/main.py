@@ -22,7 +22,7 @@ from go2 import wire
 from go2.constants import TICK_UNIT_S
 from go2.mcaplog import McapLog
 from go2.mcaplog import log_array as _arr
-from go2.procinfo import StopOnSignals, peak_rss_mb, prompt_threads, quiet_gc
+from go2.procinfo import StopOnSignals, peak_rss_mb, precise_timers, prompt_threads, quiet_gc, report_io_threads
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkConfig, fault_config_for
 
@@ -171,6 +171,7 @@ def run_controller(opts: ControllerOptions) -> dict:
     overruns = 0
     last_state_wall: float | None = None
     last_footholds: bytes | None = None
+    io_threads: dict | None = None
     states_skipped = 0  # stale states skipped because a newer one was already waiting
     quiet_gc()
     prompt_threads()
@@ -209,6 +210,16 @@ def run_controller(opts: ControllerOptions) -> dict:
                     msg, payload = newer, later
             if not isinstance(msg, wire.State):
                 continue
+            if io_threads is None:  # the link is up: its I/O threads exist now
+                io = link.raise_io_priority()
+                io_threads = report_io_threads("controller", io)
+                if io.threads:
+                    # With SCHED_FIFO I/O threads, 1 ns timer slack: the zero sleeps after a put and
+                    # while the log is stored then cost ~6 µs, not ~56 µs (a zero-length sleep waits
+                    # out the 50 µs default slack). Not without them: that long zero sleep is what
+                    # lets a normal I/O thread send the command (realtime deadline misses 0.0023-0.0048
+                    # here with the slack, 0.015-0.025 with 1 ns slack and normal I/O threads).
+                    precise_timers()
             last_state_wall = now
             footholds = link.latest_footholds()
             mode_before = ctrl.mem.mode
@@ -277,6 +288,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         "frames_dropped": dict(rx.counts),
         "states_accepted": rx.accepted,
         "states_skipped_stale": states_skipped,
+        "io_threads": io_threads or {},
         "faults_injected": dict(getattr(rx_link, "counters", {})),
         "modes": ctrl.mode_history(),
         "fault_rules": rules.summary(),

@@ -47,6 +47,14 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import zenoh
 
+from go2.procinfo import (
+    IO_THREAD_PRIORITY,
+    IoThreads,
+    check_io_priority,
+    normal_io_threads,
+    realtime_io_threads,
+)
+
 __all__ = [
     "CAN_ID_CMD_HEADER",
     "CAN_ID_CRC",
@@ -120,6 +128,10 @@ class LinkConfig:
     can_port: UDP port of the udp_multicast bus's states; its commands use ``can_port + 1``
         (:func:`udp_multicast_port`). Not part of the brief's API; added so that independent
         runs and tests do not share a bus.
+    io_priority: SCHED_FIFO priority (1-99) the simulator and the controller give their Zenoh
+        I/O threads once the link is up (:meth:`SimLink.raise_io_priority`), so a state or command
+        moves at once instead of when a busy control loop's time slice ends; 0 leaves them
+        under the normal scheduler. See :func:`go2.procinfo.realtime_io_threads`.
     """
 
     transport: Transport = "zenoh"
@@ -130,6 +142,7 @@ class LinkConfig:
     can_interface: CanInterface = "auto"
     can_channel: str = "vcan0"
     can_port: int = 43113
+    io_priority: int = IO_THREAD_PRIORITY
 
     def __post_init__(self) -> None:
         if self.transport not in ("zenoh", "can"):
@@ -171,6 +184,12 @@ class LinkConfig:
             )
         if not isinstance(self.can_channel, str) or not self.can_channel:
             raise TransportError(f"LinkConfig.can_channel={self.can_channel!r}: allowed a non-empty string")
+        try:
+            check_io_priority(self.io_priority)
+        except ValueError:
+            raise TransportError(
+                f"LinkConfig.io_priority={self.io_priority!r}: allowed an integer 0 (off) to 99 (SCHED_FIFO priority)"
+            ) from None
 
 
 @dataclass(frozen=True)
@@ -284,11 +303,16 @@ def _close_session(session: zenoh.Session, entities: list[Any]) -> None:
 
 
 def _let_zenoh_send() -> None:
-    """Hand the GIL over once after a put. zenoh-python finishes a put on one of its own threads,
-    which needs the GIL: measured here, a sender that goes on computing in Python after put() held
-    the sample back for as long as it computed (a 288-byte sample: 0.10 ms p50 to the other
-    process, 0.56 ms when the sender computed for 0.5 ms after the put; 0.10 ms again with one
-    release between). A zero sleep releases the GIL and lets that thread take it at once."""
+    """Give the core away once after a put. zenoh-python hands the sample to one of Zenoh's own
+    threads, which must be scheduled before the bytes leave; a sender that goes on computing
+    keeps it waiting for the scheduler. Measured here (a 288-byte sample, one way, the sender
+    computing after the put, I/O threads under the normal scheduler): 0.66 ms p50 with 0.5 ms of
+    computing, 0.21 ms with one zero sleep between. It is not the GIL: with 50 ms of computing the
+    sample still took ~0.48 ms. A zero sleep lets that thread run: at Linux's default 50 µs timer
+    slack it lasts ~56 µs, long enough for it. SCHED_FIFO I/O threads
+    (:func:`go2.procinfo.realtime_io_threads`, 0.18 ms p50 without the sleep) preempt the sender
+    at once and do not need it; the processes that get them shorten the sleep to ~6 µs
+    (:func:`go2.procinfo.precise_timers`)."""
     time.sleep(0)
 
 
@@ -743,6 +767,13 @@ class _Link:
         """Frame counters of the CAN assembler (empty in Zenoh mode)."""
         return dict(self._can.assembler.counters) if self._can is not None else {}
 
+    def raise_io_priority(self) -> IoThreads:
+        """Put this process's Zenoh I/O threads under SCHED_FIFO at ``cfg.io_priority`` (0: none),
+        once the link is up (the session's threads exist then); idempotent. The result says which
+        threads, or why none (no permission): the caller reports it."""
+        self._check_open()
+        return realtime_io_threads(self.cfg.io_priority)
+
     def _check_open(self) -> None:
         if self._closed:
             raise TransportError(f"{type(self).__name__} is closed: allowed only before close()")
@@ -1176,6 +1207,7 @@ def _echo_server(cfg: LinkConfig, idle_limit_s: float) -> None:
     """Child process of :func:`measure_rtt`: answer every command with a 288-byte state."""
     with SimLink(cfg) as link:
         last = time.monotonic()
+        raised = False
         while time.monotonic() - last < idle_limit_s:
             cmd = link.recv_command(0.2)
             if cmd is None:
@@ -1186,6 +1218,9 @@ def _echo_server(cfg: LinkConfig, idle_limit_s: float) -> None:
                 continue
             if seq == _STOP_SEQ:
                 break
+            if not raised:  # the first command: the link is up, its I/O threads exist
+                link.raise_io_priority()
+                raised = True
             link.send_state(_synthetic_message(CAN_ID_STATE_HEADER, _STATE_BODY_IDS_LIST, seq, seq))
 
 
@@ -1223,20 +1258,35 @@ def _spawn_echo_server(cfg: LinkConfig, idle_limit_s: float) -> subprocess.Popen
     )
 
 
+def _spawn_load(n: int) -> list[subprocess.Popen[bytes]]:
+    """``n`` processes that only spin (normal priority): every core busy, as in a control run."""
+    return [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
+        for _ in range(n)
+    ]
+
+
 def measure_rtt(
-    cfg: LinkConfig, n: int, timeout_s: float = 1.0, startup_timeout_s: float = 20.0
+    cfg: LinkConfig, n: int, timeout_s: float = 1.0, startup_timeout_s: float = 20.0, load_procs: int = 0
 ) -> dict[str, Any]:
     """Time n round trips: this process sends a 224-byte command, a child process replies 288 bytes.
 
-    The child (a fresh interpreter) runs a :class:`SimLink`, this process a :class:`ControllerLink`.
-    Returns ``{"transport", "interface", "n", "lost", "p50_us", "p90_us", "p99_us", "mean_us",
-    "min_us", "max_us"}`` (round-trip times in µs). Raises TransportError if the child never answers.
+    The child (a fresh interpreter) runs a :class:`SimLink`, this process a :class:`ControllerLink`;
+    both give their Zenoh I/O threads ``cfg.io_priority`` once the link is up (and this process
+    puts its own back to the normal scheduler at the end). ``load_procs`` spinning processes keep
+    the cores busy meanwhile (0: an idle machine). Returns ``{"transport", "interface", "n",
+    "lost", "load_procs", "io_threads", "p50_us", "p90_us", "p99_us", "mean_us", "min_us",
+    "max_us"}`` (round-trip times in µs). Raises TransportError if the child never answers.
     """
     if not isinstance(n, int) or n < 1:
         raise TransportError(f"measure_rtt n={n!r}: allowed an integer >= 1")
+    if not isinstance(load_procs, int) or load_procs < 0:
+        raise TransportError(f"measure_rtt load_procs={load_procs!r}: allowed an integer >= 0")
     child = _spawn_echo_server(cfg, idle_limit_s=10.0)
     rtts: list[float] = []
     lost = 0
+    load: list[subprocess.Popen[bytes]] = []
+    io: IoThreads | None = None
     try:
         with ControllerLink(cfg) as link:
             # Handshake: ping until the child answers (it needs a moment to import and open).
@@ -1250,7 +1300,9 @@ def measure_rtt(
                         f"measure_rtt: no echo from the simulator side within {startup_timeout_s} s "
                         f"(transport={cfg.transport})"
                     )
-            time.sleep(0.05)
+            io = link.raise_io_priority()
+            load = _spawn_load(load_procs)
+            time.sleep(0.05 + 0.2 * bool(load_procs))  # the spinners started
             link.drain_states()
             cmd_ids = list(range(0x100, 0x100 + _N_CMD_BODY))
             for k in range(1, n + 1):
@@ -1269,6 +1321,11 @@ def measure_rtt(
             link.send_command(_synthetic_message(CAN_ID_CMD_HEADER, cmd_ids, _STOP_SEQ, 0))
             interface = resolve_can_interface(cfg)[0] if cfg.transport == "can" else "zenoh"
     finally:
+        for p in load:
+            p.kill()
+            p.wait()
+        if io is not None and io.threads:
+            normal_io_threads()
         try:
             child.wait(5.0)
         except subprocess.TimeoutExpired:
@@ -1286,6 +1343,8 @@ def measure_rtt(
         "interface": interface,
         "n": n,
         "lost": lost,
+        "load_procs": load_procs,
+        "io_threads": io.to_dict() if io is not None else {},
         "p50_us": pct(50),
         "p90_us": pct(90),
         "p99_us": pct(99),

@@ -23,7 +23,14 @@ import orjson
 from go2 import wire
 from go2.constants import CONTROL_DT
 from go2.mcaplog import McapLog
-from go2.procinfo import StopOnSignals, peak_rss_mb, precise_timers, prompt_threads, quiet_gc
+from go2.procinfo import (
+    StopOnSignals,
+    peak_rss_mb,
+    precise_timers,
+    prompt_threads,
+    quiet_gc,
+    report_io_threads,
+)
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink, fault_config_for
 from sim_server.sim import Go2Sim
@@ -63,6 +70,7 @@ class SimResult:
     drops: dict[str, int]
     injected: dict[str, int]
     reason: str  # why it stopped: duration | signal | no_controller
+    io_threads: dict = field(default_factory=dict)  # IoThreads.to_dict() once a controller spoke
 
     def to_dict(self) -> dict:
         return {
@@ -75,6 +83,7 @@ class SimResult:
             "faults_injected": self.injected,
             "stop_reason": self.reason,
             "peak_rss_mb": peak_rss_mb(),
+            "io_threads": self.io_threads,
         }
 
 
@@ -98,6 +107,7 @@ def run_sim(opts: SimOptions) -> SimResult:
     wall0 = time.monotonic()
     reason = "duration"
     link = SimLink(opts.link)
+    io_threads: dict = {}
     faulty = FaultyLink(link, _fault_config(sc), clock=lambda: sim.t)
     try:
         last_footholds_t = -1.0
@@ -146,6 +156,15 @@ def run_sim(opts: SimOptions) -> SimResult:
                 started = True
         quiet_gc()
         prompt_threads()
+        precise = False
+        if started:
+            io = link.raise_io_priority()
+            io_threads = report_io_threads("sim", io)
+            # The realtime loop sleeps to its ticks with 1 ns timer slack; with SCHED_FIFO I/O
+            # threads lockstep does too (a zero sleep after a put then costs ~6 µs, not ~56 µs;
+            # with normal I/O threads that long zero sleep is what lets them send at once).
+            if io.threads or opts.clock == "realtime":
+                precise = precise_timers()
         wall0 = time.monotonic()
         if started:
             if opts.clock == "lockstep":
@@ -153,7 +172,7 @@ def run_sim(opts: SimOptions) -> SimResult:
                     sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop
                 )
             else:
-                spin_s = REALTIME_SPIN_PRECISE_S if precise_timers() else REALTIME_SPIN_S
+                spin_s = REALTIME_SPIN_PRECISE_S if precise else REALTIME_SPIN_S
                 state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop, spin_s)
             if stop.flag:
                 reason = "signal"
@@ -182,6 +201,7 @@ def run_sim(opts: SimOptions) -> SimResult:
         drops=dict(rx.counts),
         injected=dict(faulty.counters),
         reason=reason,
+        io_threads=io_threads,
     )
     if opts.out_dir is not None:
         (Path(opts.out_dir) / "sim_summary.json").write_text(json.dumps(result.to_dict(), indent=2))

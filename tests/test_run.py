@@ -62,6 +62,13 @@ def test_run_stand_writes_logs_and_report(tmp_path: Path, transport: str) -> Non
     assert {"/lowstate", "/lowcmd", "/mode", "/timing"} <= topics
     assert rep["processes"]["sim"]["returncode"] == 0
     assert rep["processes"]["controller"]["returncode"] == 0
+    # Both processes say what became of their Zenoh I/O threads' priority (--io-priority 10).
+    for name in ("sim_summary.json", "controller_summary.json"):
+        io = json.loads((out / name).read_text())["io_threads"]
+        assert io["priority"] == 10, (name, io)
+        assert (io["policy"] == "SCHED_FIFO" and io["threads"] and io["error"] is None) or (
+            io["policy"] == "normal" and "CAP_SYS_NICE" in io["error"]
+        ), (name, io)
 
 
 def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:

@@ -19,6 +19,8 @@ from typing import Annotated, Any  # noqa: E402
 
 import typer  # noqa: E402
 
+from go2.procinfo import IO_THREAD_PRIORITY  # noqa: E402
+
 app = typer.Typer(
     add_completion=False,
     rich_markup_mode=None,  # help texts carry units in brackets, e.g. "[s]"
@@ -65,6 +67,15 @@ CanChOpt = Annotated[
     typer.Option("--can-channel", help="CAN channel: vcan0/can0 for socketcan, a multicast address for udp_multicast."),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print only the result as JSON.")]
+IoPriorityOpt = Annotated[
+    int,
+    typer.Option(
+        "--io-priority",
+        help="SCHED_FIFO priority (1-99) for the process's Zenoh I/O threads, so a state or command is "
+        "sent and received at once rather than when a busy control loop's time slice ends; 0: normal "
+        "scheduler. Needs CAP_SYS_NICE or `ulimit -r`; if refused the run goes on and its summary says so.",
+    ),
+]
 ZenohModeOpt = Annotated[
     str,
     typer.Option(
@@ -94,6 +105,12 @@ def _load_scenario(scenario: str, sets: list[str] | None, seed: int | None) -> A
         _fail(str(exc))
 
 
+def _check_io_priority(io_priority: int) -> int:
+    if not 0 <= io_priority <= 99:
+        _fail(f"--io-priority: {io_priority} is not allowed; allowed: 0 (off) to 99")
+    return io_priority
+
+
 def _link_config(
     transport: str,
     prefix: str,
@@ -102,6 +119,7 @@ def _link_config(
     can_channel: str | None,
     role: str,
     zenoh_mode: str = "peer",
+    io_priority: int = IO_THREAD_PRIORITY,
 ) -> Any:
     from go2.transport import LinkConfig
 
@@ -114,6 +132,7 @@ def _link_config(
         "can_interface": can_interface,
         "zenoh_mode": zenoh_mode,
     }
+    kwargs["io_priority"] = _check_io_priority(io_priority)
     if can_channel:
         kwargs["can_channel"] = can_channel
     if endpoint:
@@ -158,6 +177,7 @@ def sim(
         typer.Option("--connect-timeout", help="Wall time to wait for the first command before giving up [s]."),
     ] = 60.0,
     out: Annotated[Path | None, typer.Option("--out", help="Folder for truth.mcap and sim_summary.json.")] = None,
+    io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
     """Run the simulator process alone (the Go2's low-level interface over Zenoh or CAN)."""
@@ -167,7 +187,7 @@ def sim(
     if lockstep_timeout <= 0:
         _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
     sc = _load_scenario(scenario, set_, seed)
-    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "sim", zenoh_mode)
+    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "sim", zenoh_mode, io_priority)
     from sim_server.main import SimOptions, run_sim
 
     res = run_sim(
@@ -239,6 +259,7 @@ def controller(
     collect_ramp: Annotated[
         float, typer.Option("--collect-ramp", help="With --collect: 0 steps to each target, else its ramp time [s].")
     ] = 0.0,
+    io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
     """Run the controller process alone; it talks to the simulator only through the interface."""
@@ -252,7 +273,7 @@ def controller(
             _fail(f"--policy: {policy!r} is not allowed with --collect; allowed: vbl (the teacher)")
         collect_cfg = _collect_config(collect, collect_duration, collect_segment, collect_displacement,
                                       collect_ramp, sc.seed)
-    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "controller", zenoh_mode)
+    link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "controller", zenoh_mode, io_priority)
     from controller.main import ControllerOptions, run_controller
 
     try:
@@ -305,6 +326,7 @@ def run(
             "--lockstep-timeout", help="Simulator's wall time to wait for the answering command in lockstep [s]."
         ),
     ] = None,
+    io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
     """Launch simulator and controller as two OS processes, supervise them, write logs and report.json."""
@@ -317,6 +339,7 @@ def run(
         _fail(f"--duration: {duration} must be > 0 s")
     if lockstep_timeout is not None and lockstep_timeout <= 0:
         _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
+    _check_io_priority(io_priority)
     sc = _load_scenario(scenario, set_, seed)
     from tools.run import RunOptions, launch
 
@@ -329,6 +352,7 @@ def run(
             duration_s=duration,
             out_dir=out,
             lockstep_timeout_s=lockstep_timeout,
+            io_priority=io_priority,
         ),
         echo=None if json_ else typer.echo,
     )

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import yaml
 
+from go2.procinfo import IO_THREAD_PRIORITY
 from go2.scenario import Scenario, scenario_to_dict
 
 
@@ -38,6 +39,7 @@ class RunOptions:
     extra_controller_args: tuple[str, ...] = ()
     lockstep_timeout_s: float | None = None  # [s wall] sim's --lockstep-timeout; None: the sim's default
     plots: bool = True  # the report's PNG plots (a benchmark run needs only its figures)
+    io_priority: int = IO_THREAD_PRIORITY  # both processes' --io-priority (0: normal scheduler)
 
 
 def free_tcp_endpoint() -> str:
@@ -79,7 +81,8 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
     scen_file = out / "scenario.yaml"
     scen_file.write_text(yaml.safe_dump(scenario_to_dict(sc), sort_keys=False))
     endpoint = opts.endpoint or free_tcp_endpoint()
-    common = ["--scenario", str(scen_file), "--transport", opts.transport, "--out", str(out)]
+    common = ["--scenario", str(scen_file), "--transport", opts.transport, "--out", str(out),
+              "--io-priority", str(opts.io_priority)]
     if opts.duration_s is not None:
         common += ["--duration", str(opts.duration_s)]
     if opts.transport == "zenoh":
