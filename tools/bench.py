@@ -120,12 +120,19 @@ def bench_sim(cfg: BenchConfig) -> dict[str, Any]:
 
 # ---- transports -------------------------------------------------------------------------
 def bench_rtt(cfg: BenchConfig) -> dict[str, Any]:
+    import os
+
+    from go2.procinfo import IO_THREAD_PRIORITY
     from go2.transport import LinkConfig, measure_rtt
     from tools.run import free_multicast_channel, free_tcp_endpoint
 
     out: dict[str, Any] = {}
-    ep = free_tcp_endpoint()
-    z = measure_rtt(LinkConfig(transport="zenoh", sim_listen=(ep,), connect=(ep,)), cfg.rtt_n)
+
+    def zenoh_cfg(io_priority: int) -> LinkConfig:
+        ep = free_tcp_endpoint()
+        return LinkConfig(transport="zenoh", sim_listen=(ep,), connect=(ep,), io_priority=io_priority)
+
+    z = measure_rtt(zenoh_cfg(IO_THREAD_PRIORITY), cfg.rtt_n)
     ep2 = free_tcp_endpoint()
     c = measure_rtt(
         LinkConfig(
@@ -143,8 +150,25 @@ def bench_rtt(cfg: BenchConfig) -> dict[str, Any]:
         out[f"{name}_rtt_us_p99"] = r["p99_us"]
         out[f"_{name}_rtt"] = {
             "how": f"{r['n']} round trips, 224-byte command -> 288-byte state echo in a second process, "
-            f"no work; interface {r.get('interface')}; lost {r.get('lost')}",
+            f"no work; interface {r.get('interface')}; lost {r.get('lost')}; "
+            f"I/O threads {r['io_threads'].get('policy')}",
         }
+    # On a busy machine (one spinning process per core, as in a control run on two cores), the
+    # same round trip with both processes' Zenoh I/O threads under the normal scheduler and under
+    # SCHED_FIFO, one after the other in this run.
+    n_load = os.cpu_count() or 2
+    normal = measure_rtt(zenoh_cfg(0), cfg.rtt_n, load_procs=n_load)
+    fifo = measure_rtt(zenoh_cfg(IO_THREAD_PRIORITY), cfg.rtt_n, load_procs=n_load)
+    for q in ("p50", "p90", "p99"):
+        out[f"zenoh_loaded_rtt_us_{q}"] = fifo[f"{q}_us"]
+        out[f"zenoh_loaded_rtt_us_{q}_io_normal"] = normal[f"{q}_us"]
+        out[f"zenoh_loaded_rtt_{q}_ratio_io_fifo_over_normal"] = fifo[f"{q}_us"] / normal[f"{q}_us"]
+    out["_zenoh_loaded_rtt"] = {
+        "how": f"{cfg.rtt_n} round trips each while {n_load} processes spin (every core busy); "
+        f"I/O threads normal, then SCHED_FIFO {IO_THREAD_PRIORITY} "
+        f"({fifo['io_threads'].get('policy')}; {fifo['io_threads'].get('error') or 'granted'}); "
+        f"lost {normal['lost']} / {fifo['lost']}",
+    }
     return out
 
 
