@@ -30,6 +30,12 @@ x-runtime: &runtime
   stop_signal: SIGINT      # the processes close their MCAP logs on SIGINT/SIGTERM
   stop_grace_period: 20s
   restart: "no"
+  # SCHED_FIFO for the Zenoh I/O threads (--io-priority, default 10): states and commands move
+  # at once instead of when a busy control loop's time slice ends. Without these the processes
+  # run anyway and their summaries say the priority was refused.
+  cap_add: [SYS_NICE]
+  ulimits:
+    rtprio: 99
 
 services:
   zenoh-router:

@@ -149,6 +149,10 @@ def test_expected_services_exist_with_their_commands() -> None:
         cmd = _command(services[name])
         assert cmd[:2] == ["ultraslow", ROLE_OF[name]], f"{name}: {cmd}"
     assert services["zenoh-router"].get("command"), "the router needs its config file on the command line"
+    # The control processes may raise their Zenoh I/O threads to SCHED_FIFO (--io-priority).
+    for name in ("sim", "controller", "sim-can", "controller-can"):
+        assert "SYS_NICE" in services[name].get("cap_add", []), name
+        assert services[name].get("ulimits", {}).get("rtprio", 0) >= 10, name
 
 
 def test_images_build_refs_volumes_and_networks_exist() -> None:
