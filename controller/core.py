@@ -258,8 +258,9 @@ class Controller:
         """Ask the sequencer to go back to four legs at its next tick and stay there (a link
         fault rule, :mod:`controller.faults`): the balance schedule lowers lifted feet now
         (LIFT/HOLD → LOWER from the current swing targets), skips a pending lift (SHIFT/UNLOAD →
-        SETTLE) and balances no further pair (SETTLE → DONE); the gait over footholds goes to
-        FAULT (STAND on all four feet). No effect in DAMP or with the stand policy."""
+        SETTLE) and balances no further pair (SETTLE → DONE); the gait over footholds gives its
+        step up and ends on four feet, every foot on a foothold (:func:`controller.gait.four_leg_fallback`).
+        No effect in DAMP or with the stand policy."""
         self.mem.four_leg_request = why
 
     def request_damp(self, why: str) -> None:
@@ -278,7 +279,7 @@ class Controller:
             mem.four_leg_only = True
             if why is None:
                 return s
-            new = self._seq_fault(s, t, f"four legs asked: {why}")
+            new = gaitseq.four_leg_fallback(self.cfg.gait, s, ev, mem.footholds, why)
         else:
             from dataclasses import replace as _replace  # noqa: PLC0415
 
@@ -517,6 +518,7 @@ class Controller:
         if mem.schedule is None:
             mem.phase_log.append((t, s_old.phase.value, s_old.why))
         ev = self._events(est, ms, p_com, st.foot_force)
+        s_prev = s_old  # before a four-leg fallback: a step it changes is logged again
         s_old = self._four_leg_fallback(s_old, ev)
         s_new = self._seq_advance(s_old, ev)
         if mem.payload_window and s_new.phase != s_old.phase:
@@ -529,7 +531,7 @@ class Controller:
         if s_new.phase != s_old.phase:
             mem.phase_log.append((t, s_new.phase.value, s_new.why))
         mem.schedule = s_new
-        dz_start = self._gait_events(s_old, s_new, info, ev)
+        dz_start = self._gait_events(s_prev, s_new, info, ev)
         self._switch(plan.mode, s_new.why)
         if plan.payload_window:
             mem.payload_acc = accumulate(

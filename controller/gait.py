@@ -125,7 +125,10 @@ class GaitConfig:
     accounts for the feet's rolling (:class:`RollingFeet`); touchdown_light_n [N],
     touchdown_light_s [s]: a lowering foot whose measured force, low-passed with this time
     constant, exceeds this light force has touched down too (besides a measured force above
-    ``schedule.touchdown_force_n``).
+    ``schedule.touchdown_force_n``); abort_speed_m_s [m/s], abort_transfer_min_s [s],
+    abort_rest_s [s]: a step given up on two legs (:func:`four_leg_fallback`) moves each lifted
+    foot from where it is to above its touchdown point at this speed, in no less than the
+    minimum time, rests there, then lowers as a step does.
     """
 
     schedule: ScheduleConfig = field(default_factory=lambda: ScheduleConfig(hold_s=6.0, **STEP_TIMING))
@@ -152,15 +155,18 @@ class GaitConfig:
     rolling_odometry: bool = True
     touchdown_light_n: float = 1.5
     touchdown_light_s: float = 0.02
+    abort_speed_m_s: float = 0.10
+    abort_transfer_min_s: float = 0.5
+    abort_rest_s: float = 0.3
 
     def __post_init__(self) -> None:
-        positive = ("step_length_m", "max_com_advance_m", "capture_m", "foot_radius_m")
+        positive = ("step_length_m", "max_com_advance_m", "capture_m", "foot_radius_m", "abort_speed_m_s")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0.0):
                 raise GaitError(f"gait.{name}: {v!r} is not allowed (needs a finite value > 0 m)")
         for name in ("tie_m", "z_correction_max_m", "z_start_correction_max_m", "z_start_correction_min_m",
-                     "touchdown_light_n", "touchdown_light_s"):
+                     "touchdown_light_n", "touchdown_light_s", "abort_transfer_min_s", "abort_rest_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
                 raise GaitError(f"gait.{name}: {v!r} is not allowed (needs a finite value >= 0)")
@@ -291,7 +297,11 @@ class GaitState:
     feet seen touching down (4,); landed_world: their foot centres at touchdown, world [m]
     (4, 3); reload: feet whose forces ramp back in this settle (4,); force_filt: low-passed
     measured foot forces while lowering [N] (4,); waiting: why the next step
-    is not taken yet ("" when it is not waiting); why: reason of the last transition.
+    is not taken yet ("" when it is not waiting); why: reason of the last transition; stop: why
+    no further step is taken ("" while walking; set by :func:`four_leg_fallback`: the next
+    settle ends in DONE); swing_from: where a given-up step's lifted feet were, world [m]
+    (4, 3), and abort_transfer_s [s]: the time their move back over a foothold takes (None
+    unless a step was given up in the air).
     """
 
     phase: Phase
@@ -308,6 +318,9 @@ class GaitState:
     force_filt: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
     waiting: str = ""
     why: str = "start"
+    stop: str = ""
+    swing_from: np.ndarray | None = None
+    abort_transfer_s: float | None = None
 
 
 def initial_state(t: float) -> GaitState:
@@ -320,6 +333,60 @@ def fault(s: GaitState, t: float, why: str) -> GaitState:
     if s.phase == Phase.FAULT:
         return s
     return replace(s, phase=Phase.FAULT, t0=float(t), why=why)
+
+
+def four_leg_fallback(
+    cfg: GaitConfig, s: GaitState, ev: ScheduleEvents, pegs: tuple[Peg, ...], why: str
+) -> GaitState:
+    """Give the walk up safely and end balanced on four feet, each on a foothold (a link fault
+    rule or the selector asked for four legs). Pegs are the only safe contacts, so lifted feet
+    are never simply dropped: in LIFT or HOLD each lifted foot goes from where it is to above the
+    nearer (in xy) of the foothold it left and its step's target, at ``abort_speed_m_s``, rests
+    ``abort_rest_s`` and lowers as in a step (touchdown by foot force, as always); a foot already
+    lowering (LOWER) goes on to its target. On four feet (SHIFT, UNLOAD) the CoM is left where it
+    is and any unloaded feet are loaded again (SETTLE). In every case the next settle ends in
+    DONE (four-leg balance, no further step). STAND_UP, FAULT and DONE are left as they are,
+    except that no step follows a stand-up. A step whose feet went back is not counted as taken."""
+    if s.phase in (Phase.FAULT, Phase.DONE) or s.stop:
+        return s
+    t = float(ev.t)
+    why = f"four legs asked: {why}"
+    if s.phase in (Phase.STAND_UP, Phase.SETTLE, Phase.LOWER):
+        return replace(s, stop=why)
+    if s.phase in (Phase.SHIFT, Phase.UNLOAD):
+        assert s.step is not None
+        unload_left = 1.0 if s.phase == Phase.SHIFT else 1.0 - smoothstep((t - s.t0) / cfg.schedule.unload_s)
+        reload = None if unload_left >= 1.0 else ~support_mask(s.step.pair)
+        return replace(
+            s, phase=Phase.SETTLE, t0=t, step=None, com_anchor_xy=np.array(ev.p_com_xy[:2]),
+            reload=reload, stop=why, why=why,
+        )
+    assert s.phase in (Phase.LIFT, Phase.HOLD) and s.step is not None and s.lift_world is not None
+    dt = t - s.t0
+    by_id = {p.id: p for p in pegs}
+    frm = s.lift_world.copy()
+    targets, chosen, longest = [], [], 0.0
+    for leg, peg in zip(s.step.legs, s.step.pegs, strict=True):
+        p_now = swing_point(cfg, s, leg, dt)[0]
+        frm[leg] = p_now
+        home = s.lift_world[leg]
+        tgt = s.step.target_of(leg)
+        back = float(np.hypot(*(p_now[:2] - home[:2]))) <= float(np.hypot(*(p_now[:2] - tgt[:2])))
+        if back:
+            left = by_id.get(s.on_peg[leg])
+            if left is None:  # not known as a peg: the point it stood on is still where it was safe
+                left = Peg(s.on_peg[leg], float(home[0]), float(home[1]), float(home[2]) - cfg.foot_radius_m,
+                           cfg.foot_radius_m)
+            tgt, peg = home, left
+        targets.append(np.array(tgt, dtype=float))
+        chosen.append(peg)
+        top = np.array([tgt[0], tgt[1], max(p_now[2], tgt[2] + cfg.schedule.lift_height_m)])
+        longest = max(longest, float(np.linalg.norm(top - p_now)))
+    step_ = replace(s.step, pegs=tuple(chosen), target_world=np.array(targets))
+    transfer = max(cfg.abort_transfer_min_s, longest / cfg.abort_speed_m_s)
+    return replace(
+        s, phase=Phase.HOLD, t0=t, step=step_, swing_from=frm, abort_transfer_s=transfer, stop=why, why=why,
+    )
 
 
 # ---- planning ------------------------------------------------------------------------------
@@ -552,6 +619,8 @@ def advance(cfg: GaitConfig, s: GaitState, ev: ScheduleEvents, pegs: tuple[Peg, 
             on_peg=feet_on_pegs(cfg, ev, pegs),
             why="stood up",
         )
+    if ph == Phase.SETTLE and dt >= sc.settle_s and s.stop:
+        return replace(s, phase=Phase.DONE, t0=t, why=s.stop)
     if ph == Phase.SETTLE and dt >= sc.settle_s:
         step = plan_step(cfg, s, ev, pegs)
         if isinstance(step, str):
@@ -587,7 +656,8 @@ def advance(cfg: GaitConfig, s: GaitState, ev: ScheduleEvents, pegs: tuple[Peg, 
         )
     if ph == Phase.LIFT and dt >= sc.lift_s:
         return replace(s, phase=Phase.HOLD, t0=t, why="lifted")
-    if ph == Phase.HOLD and dt >= sc.hold_s:
+    hold_s = sc.hold_s if s.abort_transfer_s is None else s.abort_transfer_s + cfg.abort_rest_s
+    if ph == Phase.HOLD and dt >= hold_s:
         return replace(s, phase=Phase.LOWER, t0=t, why="above the footholds")
     if ph == Phase.LOWER:
         assert s.step is not None and s.landed is not None and s.landed_world is not None
@@ -610,18 +680,20 @@ def advance(cfg: GaitConfig, s: GaitState, ev: ScheduleEvents, pegs: tuple[Peg, 
             on_peg = list(s.on_peg)
             for leg, p in zip(s.step.legs, s.step.pegs, strict=True):
                 on_peg[leg] = p.id
+            # A given-up step whose feet went back onto the pegs they left is not a step taken.
+            given_up = any(p.id == s.on_peg[leg] for leg, p in zip(s.step.legs, s.step.pegs, strict=True))
             return replace(
                 s,
                 phase=Phase.SETTLE,
                 t0=t,
-                steps_done=s.steps_done + 1,
-                last_pair=s.step.pair,
+                steps_done=s.steps_done + (0 if given_up else 1),
+                last_pair=s.last_pair if given_up else s.step.pair,
                 com_anchor_xy=np.array(ev.p_com_xy[:2]),
                 on_peg=tuple(on_peg),
                 landed=landed,
                 landed_world=landed_world,
                 reload=swing,
-                why=f"step {s.step.k}: touchdown",
+                why=f"step {s.step.k}: touchdown" + (" (given up)" if given_up else ""),
             )
         if dt >= sc.lower_s + sc.touchdown_timeout_s:
             missing = ", ".join(LEGS[i] for i in np.flatnonzero(swing & ~landed))
@@ -650,12 +722,17 @@ def swing_point(cfg: GaitConfig, s: GaitState, leg: int, dt: float) -> tuple[np.
     tx, ty, tz = s.step.target_of(leg).tolist()
     t0z = p0z + h  # top0 = p0 + (0, 0, h)
     t1z = max(t0z, tz + h)  # top1 = (tx, ty, max(top0_z, tz + h))
+    t_tr = cfg.transfer_frac * sc.hold_s
+    if s.swing_from is not None and s.abort_transfer_s is not None:
+        # A given-up step (four_leg_fallback): from where the foot was to above its touchdown point.
+        p0x, p0y, t0z = s.swing_from[leg].tolist()
+        t1z = max(t0z, tz + h)
+        t_tr = s.abort_transfer_s
     if s.phase == Phase.LIFT:
         sig = dt / sc.lift_s
         a, r = smoothstep(sig), smoothstep_rate(sig) / sc.lift_s
         return np.array([p0x + a * 0.0, p0y + a * 0.0, p0z + a * h]), np.array([r * 0.0, r * 0.0, r * h])
     if s.phase == Phase.HOLD:
-        t_tr = cfg.transfer_frac * sc.hold_s
         sig = dt / t_tr
         a, r = smoothstep(sig), smoothstep_rate(sig) / t_tr
         dx, dy, dz = tx - p0x, ty - p0y, t1z - t0z

@@ -234,6 +234,66 @@ def test_sequencer_walks_alternating_diagonals_onto_the_planned_footholds() -> N
     assert sorted(s.on_peg) == sorted([fh[i].id for i in s.on_peg])
 
 
+@pytest.mark.parametrize(
+    ("phase", "frac", "lands_on"),
+    [
+        (Phase.LIFT, 0.5, "home"),  # the feet have not moved in xy: back onto the pegs they left
+        (Phase.HOLD, 0.2, "home"),
+        (Phase.HOLD, 0.9, "target"),  # most of the way over: on to the step's footholds
+        (Phase.LOWER, 0.3, "target"),
+        (Phase.SHIFT, 0.5, None),
+        (Phase.UNLOAD, 0.5, None),
+    ],
+)
+def test_four_leg_fallback_ends_on_four_feet_each_on_a_peg(phase: Phase, frac: float, lands_on: str | None) -> None:
+    """Asked for four legs at any moment of a step, the gait never drops a foot between pegs
+    (the fallback STAND did): the lifted feet move on smoothly to a peg, then it stays on four legs."""
+    sc = load_scenario("pegs", ["pegs.steps=4", "pegs.appear=all"])
+    pegs = _pegs(sc)
+    cfg = _fast_cfg()
+    sc_ = cfg.schedule
+    dur = {Phase.LIFT: sc_.lift_s, Phase.HOLD: sc_.hold_s, Phase.LOWER: sc_.lower_s, Phase.SHIFT: sc_.shift_s,
+           Phase.UNLOAD: sc_.unload_s}[phase]
+    robot = IdealRobot(pegs)
+    s = gait.initial_state(0.0)
+    t, asked, before, phases, tds, jump = 0.0, None, None, [], [], 0.0
+    while t < 20.0:
+        ev = robot.events(t)
+        vis = _visible(pegs, t)
+        if asked is None and s.steps_done == 1 and s.phase == phase and t - s.t0 >= frac * dur:
+            asked, before = t, s
+            s = gait.four_leg_fallback(cfg, s, ev, vis, "test")
+            assert s.stop == "four legs asked: test"
+        s_new, p = gait.step(cfg, s, ev, vis)
+        if s_new.phase != s.phase:
+            phases.append((t, s_new.phase))
+        tds += gait.touchdowns(s, s_new)
+        s = s_new
+        feet = robot.feet.copy()
+        robot.apply(p, vis)
+        jump = max(jump, float(np.max(np.linalg.norm(robot.feet - feet, axis=1))))
+        t = round(t + 0.002, 6)
+    assert asked is not None and before is not None
+    assert s.phase == Phase.DONE and s.why == "four legs asked: test"
+    assert all(ph != Phase.SHIFT for ta, ph in phases if ta > asked)  # no further step
+    assert jump < 0.005  # the swing references move on from where the feet are: no jump [m / tick]
+    by_id = {p.id: p for p, _ in pegs}
+    for leg, peg_id in enumerate(s.on_peg):  # four feet down, each on the peg it is known to be on
+        peg = by_id[peg_id]
+        assert np.hypot(*(robot.feet[leg, :2] - [peg.x, peg.y])) <= peg.radius, (leg, peg_id)
+        assert robot.feet[leg, 2] == pytest.approx(peg.z + R_FOOT, abs=1e-3)  # the start pose: within 0.4 mm
+    if lands_on is None:
+        assert s.steps_done == 1 and not [td for td in tds if td["step"] == 2]
+        return
+    lifted = before.step.legs
+    got = {td["leg"]: td["foothold_id"] for td in tds if td["step"] == 2}
+    assert set(got) == set(lifted)
+    if lands_on == "home":
+        assert got == {leg: before.on_peg[leg] for leg in lifted} and s.steps_done == 1  # given up, not done
+    else:
+        assert got == {leg: p.id for leg, p in zip(lifted, before.step.pegs, strict=True)} and s.steps_done == 2
+
+
 def test_sequencer_waits_on_four_legs_until_the_footholds_appear() -> None:
     sc = load_scenario("pegs", ["pegs.steps=2", "pegs.appear=sequential", "pegs.appear_delay_s=[0.5, 0.5]"])
     fh = resolve_footholds(sc)
