@@ -430,8 +430,12 @@ def _rot_log(R: np.ndarray) -> np.ndarray:
     return th * w
 
 
-def walk(overrides: list[str], seconds: float, policy: str = "vbl") -> dict:
-    """Go2Sim + controller in process on a peg course; ground-truth figures of the walk."""
+def walk(
+    overrides: list[str], seconds: float, policy: str = "vbl", ask_four_legs: tuple[Phase, float] | None = None
+) -> dict:
+    """Go2Sim + controller in process on a peg course; ground-truth figures of the walk.
+    ask_four_legs (phase, s): ask the controller for four legs (as a fault rule does) once the
+    first step has been that long in that phase."""
     sc = load_scenario("pegs", overrides)
     sim = Go2Sim(sc)
     ctrl = Controller(ControllerConfig.for_scenario(sc, policy))
@@ -443,6 +447,10 @@ def walk(overrides: list[str], seconds: float, policy: str = "vbl") -> dict:
         if sim.t - fh_t >= 0.1 - 1e-9 or len(sim.visible_pegs) != fh_n:
             fh, fh_n, fh_t = json.dumps(sim.footholds()).encode(), len(sim.visible_pegs), sim.t
         st = wire.decode_state(wire.encode_state(sim.state()))
+        sched = ctrl.mem.schedule
+        if ask_four_legs is not None and sched is not None and sched.phase == ask_four_legs[0] and not sched.stop:
+            if sim.t - sched.t0 >= ask_four_legs[1]:
+                ctrl.request_four_leg("test")
         jc, info = ctrl.step(st, fh)
         seq += 1
         cmd = wire.Command(seq=seq, ack=st.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
@@ -528,6 +536,29 @@ def test_closed_loop_walks_two_steps_over_appearing_pegs() -> None:
     _check_walk(res, 2)
     pairs = [p["why"] for p in res["phases"] if p["phase"] == "shift"]
     assert pairs == ["step 1: shift onto rflh", "step 2: shift onto lfrh"]
+
+
+@pytest.mark.parametrize(
+    ("when", "back"),
+    [
+        pytest.param((Phase.HOLD, 0.3), True, id="early-hold"),
+        pytest.param((Phase.HOLD, 2.8), False, id="late-hold", marks=pytest.mark.slow),
+    ],
+)
+def test_closed_loop_four_legs_asked_mid_step_puts_the_feet_on_pegs(when: tuple[Phase, float], back: bool) -> None:
+    """Asked for four legs on two legs, the robot on the simulator sets its lifted feet on pegs
+    (the ones they left early in the hold, the targets late in it) and stays balanced on four."""
+    res = walk(["pegs.steps=2", "gait.settle_s=2.0", "gait.hold_s=3.0"], 18.0, ask_four_legs=when)
+    print("four legs asked:", {k: v for k, v in res.items() if k not in ("touchdowns", "phases")})
+    assert not res["fell"], res["phases"]
+    names = [p["phase"] for p in res["phases"]]
+    assert names[-2:] == ["settle", "done"] and names.count("shift") == 1, res["phases"]
+    assert res["steps"] == (0 if back else 1)
+    tds = res["touchdowns"]
+    assert len(tds) == 2 and max(res["placement"]) <= 0.02, tds  # on the peg it went to, measured on truth
+    start_pegs = {0, 1, 2, 3}  # the course's start footholds, one under each foot
+    assert ({td["foothold_id"] for td in tds} <= start_pegs) == back, tds
+    assert res["contact_slip_max_m"] <= 0.005 and res["com_max_m"] <= 0.03, res
 
 
 @pytest.mark.slow
