@@ -355,8 +355,8 @@ def four_leg_fallback(
         return replace(s, stop=why)
     if s.phase in (Phase.SHIFT, Phase.UNLOAD):
         assert s.step is not None
-        unload_left = 1.0 if s.phase == Phase.SHIFT else 1.0 - smoothstep((t - s.t0) / cfg.schedule.unload_s)
-        reload = None if unload_left >= 1.0 else ~support_mask(s.step.pair)
+        unloading = s.phase == Phase.UNLOAD and t > s.t0  # the lifted pair's load already ramps down
+        reload = ~support_mask(s.step.pair) if unloading else None
         return replace(
             s, phase=Phase.SETTLE, t0=t, step=None, com_anchor_xy=np.array(ev.p_com_xy[:2]),
             reload=reload, stop=why, why=why,

@@ -186,10 +186,8 @@ class LinkConfig:
             raise TransportError(f"LinkConfig.can_channel={self.can_channel!r}: allowed a non-empty string")
         try:
             check_io_priority(self.io_priority)
-        except ValueError:
-            raise TransportError(
-                f"LinkConfig.io_priority={self.io_priority!r}: allowed an integer 0 (off) to 99 (SCHED_FIFO priority)"
-            ) from None
+        except ValueError as exc:
+            raise TransportError(f"LinkConfig.{exc}") from None
 
 
 @dataclass(frozen=True)

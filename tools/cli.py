@@ -15,11 +15,11 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import json  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Annotated, Any  # noqa: E402
+from typing import Annotated, Any, NoReturn  # noqa: E402
 
 import typer  # noqa: E402
 
-from go2.procinfo import IO_THREAD_PRIORITY  # noqa: E402
+from go2.procinfo import IO_THREAD_PRIORITY, check_io_priority  # noqa: E402
 
 app = typer.Typer(
     add_completion=False,
@@ -86,7 +86,7 @@ ZenohModeOpt = Annotated[
 ]
 
 
-def _fail(msg: str) -> None:
+def _fail(msg: str) -> NoReturn:
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(2)
 
@@ -106,9 +106,10 @@ def _load_scenario(scenario: str, sets: list[str] | None, seed: int | None) -> A
 
 
 def _check_io_priority(io_priority: int) -> int:
-    if not 0 <= io_priority <= 99:
+    try:
+        return check_io_priority(io_priority)
+    except ValueError:
         _fail(f"--io-priority: {io_priority} is not allowed; allowed: 0 (off) to 99")
-    return io_priority
 
 
 def _link_config(
@@ -131,8 +132,8 @@ def _link_config(
         "prefix": prefix,
         "can_interface": can_interface,
         "zenoh_mode": zenoh_mode,
+        "io_priority": _check_io_priority(io_priority),
     }
-    kwargs["io_priority"] = _check_io_priority(io_priority)
     if can_channel:
         kwargs["can_channel"] = can_channel
     if endpoint:
