@@ -168,6 +168,7 @@ def run_controller(opts: ControllerOptions) -> dict:
     seq = -1  # the first command has seq 0: a restarted controller is always recognised as one
     ticks = 0
     latencies_us: list[float] = []
+    cpu_us: list[float] = []  # the main thread's CPU time over the same span [µs]
     overruns = 0
     last_state_wall: float | None = None
     last_footholds: bytes | None = None
@@ -244,7 +245,9 @@ def run_controller(opts: ControllerOptions) -> dict:
             c_sent = time.thread_time()
             # Everything below is bookkeeping and logs: after the command went out.
             lat_us = (t_sent - t_recv) * 1e6
+            tick_cpu_us = (c_sent - c_recv) * 1e6
             latencies_us.append(lat_us)
+            cpu_us.append(tick_cpu_us)
             if lat_us > 2000.0:
                 overruns += 1
             ticks += 1
@@ -263,7 +266,7 @@ def run_controller(opts: ControllerOptions) -> dict:
                 log.write_later(
                     t,
                     partial(
-                        _tick_records, msg, payload, seq, cmd_payload, jc, lat_us, (c_sent - c_recv) * 1e6,
+                        _tick_records, msg, payload, seq, cmd_payload, jc, lat_us, tick_cpu_us,
                         fault_recs, new_footholds, records,
                     ),
                 )
@@ -278,12 +281,17 @@ def run_controller(opts: ControllerOptions) -> dict:
             log.close()
         stop.restore()
     lat = np.asarray(latencies_us) if latencies_us else np.zeros(1)
+    cpu = np.asarray(cpu_us) if cpu_us else np.zeros(1)
     summary = {
         "policy": opts.policy,
         "ticks": ticks,
         "stop_reason": reason,
         "tick_latency_us_p50": float(np.percentile(lat, 50)),
         "tick_latency_us_p99": float(np.percentile(lat, 99)),
+        # CPU time of the same span (state received to command sent): where it is well below the
+        # latency, the loop waited (another thread or process had the core, or the GIL).
+        "tick_cpu_us_p50": float(np.percentile(cpu, 50)),
+        "tick_cpu_us_p99": float(np.percentile(cpu, 99)),
         "tick_overruns": overruns,
         "frames_dropped": dict(rx.counts),
         "states_accepted": rx.accepted,

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import orjson
 
 from go2 import wire
@@ -71,6 +72,10 @@ class SimResult:
     injected: dict[str, int]
     reason: str  # why it stopped: duration | signal | no_controller
     io_threads: dict = field(default_factory=dict)  # IoThreads.to_dict() once a controller spoke
+    physics_us: list[float] = field(default_factory=list)  # [µs wall] each tick's 10 physics steps
+
+    def _physics_pct(self, p: float) -> float | None:
+        return float(np.percentile(self.physics_us, p)) if self.physics_us else None
 
     def to_dict(self) -> dict:
         return {
@@ -84,6 +89,10 @@ class SimResult:
             "stop_reason": self.reason,
             "peak_rss_mb": peak_rss_mb(),
             "io_threads": self.io_threads,
+            # Wall time of a tick's physics alone (Go2Sim.step_tick): how much of the 2 ms period
+            # this host needs for the simulation itself, whatever the controller does.
+            "physics_us_p50": self._physics_pct(50),
+            "physics_us_p99": self._physics_pct(99),
         }
 
 
@@ -108,6 +117,7 @@ def run_sim(opts: SimOptions) -> SimResult:
     reason = "duration"
     link = SimLink(opts.link)
     io_threads: dict = {}
+    physics_us: list[float] = []
     faulty = FaultyLink(link, _fault_config(sc), clock=lambda: sim.t)
     try:
         last_footholds_t = -1.0
@@ -169,11 +179,11 @@ def run_sim(opts: SimOptions) -> SimResult:
         if started:
             if opts.clock == "lockstep":
                 state = _lockstep_loop(
-                    sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop
+                    sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop, physics_us
                 )
             else:
                 spin_s = REALTIME_SPIN_PRECISE_S if precise else REALTIME_SPIN_S
-                state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop, spin_s)
+                state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop, spin_s, physics_us)
             if stop.flag:
                 reason = "signal"
         elif stop.flag:
@@ -202,15 +212,18 @@ def run_sim(opts: SimOptions) -> SimResult:
         injected=dict(faulty.counters),
         reason=reason,
         io_threads=io_threads,
+        physics_us=physics_us,
     )
     if opts.out_dir is not None:
         (Path(opts.out_dir) / "sim_summary.json").write_text(json.dumps(result.to_dict(), indent=2))
     return result
 
 
-def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop) -> wire.State:  # type: ignore[no-untyped-def]
+def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop, physics_us) -> wire.State:  # type: ignore[no-untyped-def]
     while sim.t < duration - 1e-9 and not stop.flag:
+        t0 = time.perf_counter()
         sim.step_tick(answered_seq=state.seq)
+        physics_us.append((time.perf_counter() - t0) * 1e6)
         sim.next_state_seq()
         state = sim.state()
         publish(state)
@@ -230,16 +243,23 @@ def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop) -> 
     return state
 
 
-def _realtime_loop(sim, link, rx, publish, state, duration, stop, spin_s=REALTIME_SPIN_S) -> wire.State:  # type: ignore[no-untyped-def]
+def _realtime_loop(  # type: ignore[no-untyped-def]
+    sim, link, rx, publish, state, duration, stop, spin_s=REALTIME_SPIN_S, physics_us=None
+) -> wire.State:
     """Hardware timing. The state of tick k goes out at its own wall time T_k (not before: it
     would be a state from the future); the physics of [t_k, t_k+1] runs at once with the command
     in force, while the controller works on state k. At T_k+1 the newest command is applied for
     the next 2 ms, and it is a deadline miss unless it answers state k: a one-tick actuation
-    delay, as on the robot, and a whole period for the round trip."""
+    delay, as on the robot, and a whole period for the round trip. Each tick's physics wall
+    time [µs] is appended to ``physics_us`` (a list) when one is given."""
+    if physics_us is None:
+        physics_us = []
     t0 = time.perf_counter()
     k = 0
     while sim.t < duration - 1e-9 and not stop.flag:
+        t_step = time.perf_counter()
         sim.step_tick()
+        physics_us.append((time.perf_counter() - t_step) * 1e6)
         sim.next_state_seq()
         nxt = sim.state()
         nxt_payload = wire.encode_state(nxt)

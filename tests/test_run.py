@@ -62,6 +62,12 @@ def test_run_stand_writes_logs_and_report(tmp_path: Path, transport: str) -> Non
     assert {"/lowstate", "/lowcmd", "/mode", "/timing"} <= topics
     assert rep["processes"]["sim"]["returncode"] == 0
     assert rep["processes"]["controller"]["returncode"] == 0
+    # The host's share of each tick: the simulator's physics wall time, the controller's CPU time
+    # from state to command (one thread's CPU time never exceeds the wall time of the same span,
+    # bar the µs between reading the two clocks).
+    assert 0.0 < rep["sim_physics_us_p50"] <= rep["sim_physics_us_p99"]
+    assert 0.0 < rep["tick_cpu_us_p50"] <= rep["tick_cpu_us_p99"]
+    assert rep["tick_cpu_us_p50"] <= rep["tick_latency_us_p50"] + 5.0
     # Both processes say what became of their Zenoh I/O threads' priority (--io-priority 10).
     for name in ("sim_summary.json", "controller_summary.json"):
         io = json.loads((out / name).read_text())["io_threads"]

@@ -165,9 +165,13 @@ def test_realtime_clock_publishes_states_on_time_and_counts_late_answers(lag: in
     sim.apply_command(_cmd(0, state.seq))  # the first command, as run_sim waits for it
     n = 40
     t0 = time.perf_counter()
+    physics_us: list[float] = []
     last = _realtime_loop(sim, fake, wire.Receiver("command"), fake.publish, state, n * CONTROL_DT,
-                          SimpleNamespace(flag=False))
+                          SimpleNamespace(flag=False), physics_us=physics_us)
     assert sim.counters.ticks == n and last.seq == fake.published[-1][1].seq
+    # Each tick's physics is timed: 10 steps of 0.2 ms take some µs, and less than the tick's whole
+    # period on average (the loop kept its 2 ms ticks).
+    assert len(physics_us) == n and min(physics_us) > 0.0 and sum(physics_us) / n < CONTROL_DT * 1e6
     for k, (t_pub, st) in enumerate(fake.published[1:], start=1):
         assert st.tick * TICK_UNIT_S == pytest.approx(k * CONTROL_DT)  # one state per 2 ms tick
         assert t_pub >= t0 + k * CONTROL_DT - 1e-4  # never before its own time (loop start ~ t0)

@@ -208,6 +208,8 @@ def sim(
         if json_
         else f"sim: {d['sim_s']:.2f} s simulated in {d['wall_s']:.2f} s wall "
         f"(rtf {d['realtime_factor']:.2f}), stop: {d['stop_reason']}, dropped: {d['frames_dropped']}"
+        + (f", physics p50 {d['physics_us_p50']:.0f} us p99 {d['physics_us_p99']:.0f} us a tick"
+           if d["physics_us_p50"] is not None else "")
     )
     if res.reason == "no_controller":
         raise typer.Exit(3)
@@ -296,7 +298,8 @@ def controller(
         json.dumps(summary)
         if json_
         else f"controller: {summary['ticks']} ticks, stop: {summary['stop_reason']}, "
-        f"latency p50 {summary['tick_latency_us_p50']:.0f} us p99 {summary['tick_latency_us_p99']:.0f} us"
+        f"latency p50 {summary['tick_latency_us_p50']:.0f} us p99 {summary['tick_latency_us_p99']:.0f} us, "
+        f"CPU p50 {summary['tick_cpu_us_p50']:.0f} us p99 {summary['tick_cpu_us_p99']:.0f} us"
     )
     if summary["stop_reason"] == "no_simulator":
         raise typer.Exit(3)

@@ -159,6 +159,10 @@ def build_report(
         "watchdog_events": _field(sim_sum, "counters.watchdog_events", int, 0, sim_src),
         "tick_latency_us_p50": _field(ctl_sum, "tick_latency_us_p50", float, None, ctl_src),
         "tick_latency_us_p99": _field(ctl_sum, "tick_latency_us_p99", float, None, ctl_src),
+        "tick_cpu_us_p50": _field(ctl_sum, "tick_cpu_us_p50", float, None, ctl_src),
+        "tick_cpu_us_p99": _field(ctl_sum, "tick_cpu_us_p99", float, None, ctl_src),
+        "sim_physics_us_p50": _field(sim_sum, "physics_us_p50", float, None, sim_src),
+        "sim_physics_us_p99": _field(sim_sum, "physics_us_p99", float, None, sim_src),
     }
     if launcher_wall_s is not None:
         rep["launcher_wall_s"] = launcher_wall_s
@@ -286,6 +290,10 @@ _SUMMARY_KEYS = (
     "estimator_rot_err_max_rad",
     "tick_latency_us_p50",
     "tick_latency_us_p99",
+    "tick_cpu_us_p50",
+    "tick_cpu_us_p99",
+    "sim_physics_us_p50",
+    "sim_physics_us_p99",
 )
 
 
