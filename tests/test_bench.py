@@ -54,6 +54,10 @@ def test_quick_bench_prints_every_key() -> None:
     assert out["quick"] is True
     # Every figure says how it was measured.
     assert any(k.startswith("_") and "how" in v for k, v in out.items() if isinstance(v, dict))
+    # The realtime figure comes with what the host gave its run (physics and controller time a tick).
+    rt = out["_realtime_deadline_miss_rate"]
+    assert 0 < rt["sim_physics_us_p50"] <= rt["sim_physics_us_p99"]
+    assert 0 < rt["tick_cpu_us_p50"] <= rt["tick_cpu_us_p99"]
 
 
 def test_full_bench_steps_run_on_a_collect_logs_recorded_inputs(tmp_path: Path) -> None:
