@@ -383,3 +383,14 @@ def test_deferred_log_backlog_is_bounded(tmp_path: Path) -> None:
     assert log.pump(lambda: True) == 0
     log.close()
     assert [m["k"] for _, _, m in read_messages(tmp_path / "b.mcap")] == list(range(12))
+
+
+def test_report_summary_shows_an_unrecorded_key_as_a_dash() -> None:
+    """Logs of older versions lack the newer keys (None in the report): the text says '-', not 'None'."""
+    from tools.report import format_side_by_side, format_summary
+
+    text = format_summary({"fell": False, "tick_cpu_us_p50": None, "sim_physics_us_p99": 812.5})
+    lines = {ln.split()[0]: ln.split()[1] for ln in text.splitlines()}
+    assert lines == {"fell": "False", "tick_cpu_us_p50": "-", "sim_physics_us_p99": "812.5"}
+    both = format_side_by_side({"tick_cpu_us_p50": None}, {"tick_cpu_us_p50": 640.0}, ["old", "new"])
+    assert both.splitlines()[1].split() == ["tick_cpu_us_p50", "-", "640"]

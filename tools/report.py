@@ -298,6 +298,8 @@ _SUMMARY_KEYS = (
 
 
 def _fmt(v: Any) -> str:
+    if v is None:  # not recorded (e.g. a key that logs of older versions do not hold)
+        return "-"
     if isinstance(v, float):
         return f"{v:.4g}"
     if isinstance(v, dict):
