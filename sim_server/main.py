@@ -183,7 +183,7 @@ def run_sim(opts: SimOptions) -> SimResult:
                 )
             else:
                 spin_s = REALTIME_SPIN_PRECISE_S if precise else REALTIME_SPIN_S
-                state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop, spin_s, physics_us)
+                state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop, physics_us, spin_s)
             if stop.flag:
                 reason = "signal"
         elif stop.flag:
@@ -219,11 +219,16 @@ def run_sim(opts: SimOptions) -> SimResult:
     return result
 
 
+def _timed_step(sim: Go2Sim, physics_us: list[float], answered_seq: int | None = None) -> None:
+    """One tick's physics (:meth:`Go2Sim.step_tick`), its wall time [µs] appended to ``physics_us``."""
+    t0 = time.perf_counter()
+    sim.step_tick(answered_seq=answered_seq)
+    physics_us.append((time.perf_counter() - t0) * 1e6)
+
+
 def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop, physics_us) -> wire.State:  # type: ignore[no-untyped-def]
     while sim.t < duration - 1e-9 and not stop.flag:
-        t0 = time.perf_counter()
-        sim.step_tick(answered_seq=state.seq)
-        physics_us.append((time.perf_counter() - t0) * 1e6)
+        _timed_step(sim, physics_us, answered_seq=state.seq)
         sim.next_state_seq()
         state = sim.state()
         publish(state)
@@ -244,22 +249,18 @@ def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop, phy
 
 
 def _realtime_loop(  # type: ignore[no-untyped-def]
-    sim, link, rx, publish, state, duration, stop, spin_s=REALTIME_SPIN_S, physics_us=None
+    sim, link, rx, publish, state, duration, stop, physics_us, spin_s=REALTIME_SPIN_S
 ) -> wire.State:
     """Hardware timing. The state of tick k goes out at its own wall time T_k (not before: it
     would be a state from the future); the physics of [t_k, t_k+1] runs at once with the command
     in force, while the controller works on state k. At T_k+1 the newest command is applied for
     the next 2 ms, and it is a deadline miss unless it answers state k: a one-tick actuation
     delay, as on the robot, and a whole period for the round trip. Each tick's physics wall
-    time [µs] is appended to ``physics_us`` (a list) when one is given."""
-    if physics_us is None:
-        physics_us = []
+    time [µs] is appended to ``physics_us``."""
     t0 = time.perf_counter()
     k = 0
     while sim.t < duration - 1e-9 and not stop.flag:
-        t_step = time.perf_counter()
-        sim.step_tick()
-        physics_us.append((time.perf_counter() - t_step) * 1e6)
+        _timed_step(sim, physics_us)
         sim.next_state_seq()
         nxt = sim.state()
         nxt_payload = wire.encode_state(nxt)

@@ -225,10 +225,10 @@ def bench_realtime(cfg: BenchConfig, policy: str, tmp: Path) -> dict[str, Any]:
             "ticks": r["sim"]["ticks"],
             "target": "<= 0.001",
             # What the host gave the run: the physics alone and the controller's own CPU time per tick.
-            "sim_physics_us_p50": rep.get("sim_physics_us_p50"),
-            "sim_physics_us_p99": rep.get("sim_physics_us_p99"),
-            "tick_cpu_us_p50": rep.get("tick_cpu_us_p50"),
-            "tick_cpu_us_p99": rep.get("tick_cpu_us_p99"),
+            "sim_physics_us_p50": rep["sim_physics_us_p50"],
+            "sim_physics_us_p99": rep["sim_physics_us_p99"],
+            "tick_cpu_us_p50": rep["tick_cpu_us_p50"],
+            "tick_cpu_us_p99": rep["tick_cpu_us_p99"],
         },
     }
 
