@@ -29,11 +29,12 @@ MASS = 15.2
 INERTIA = np.diag([0.07, 0.26, 0.28])
 
 CERTIFY_KEYS = {
-    "feasible", "reason", "status", "solver", "lmi_min_eig", "verified", "verify_fraction", "logdet_P",
-    "logdet_Q1", "semi_axes", "extent", "vbar_scale", "teacher_lqr", "comparison", "force_bound",
-    "matches_stored", "model", "pair", "margin", "n_verify",
+    "feasible", "reason", "status", "solver", "sigma_cert_per_s", "lmi_min_eig", "verified", "verify", "logdet_P",
+    "logdet_Q1", "semi_axes", "extent", "vbar_scales", "search", "teacher", "comparison",
+    "volume_ratio_nn_over_teacher", "matches_stored", "ok", "model", "pair", "roa_config",
 }
-ROA_KEYS = {"feasible", "reason", "status", "solver", "lmi_min_eig", "verify_fraction", "logdet_P", "semi_axes"}
+ROA_KEYS = {"feasible", "reason", "status", "solver", "sigma_cert_per_s", "lmi_min_eig", "verify", "logdet_P",
+            "semi_axes", "extent"}
 LOG_KEYS = {"iter", "mse_train", "mse_val", "frobenius", "logdet_Q1", "solver", "status", "seconds"}
 
 
@@ -85,14 +86,16 @@ def test_config_defaults_follow_table_iv_and_load_from_yaml(tmp_path: Path) -> N
     cfg = TrainConfig()
     assert (cfg.rho, cfg.eta_nn, cfg.eta_roa, cfg.batch_size, cfg.max_iter, cfg.tol, cfg.perturb) == (
         4000.0, 2000.0, 100.0, 512, 100, 0.08, 0.1)
+    assert (cfg.admm_epochs, cfg.sigma, cfg.eps, cfg.scales) == (1500, 0.01, 0.01, None)
     adm = cfg.admm_config()
     assert adm.rho == 4000.0 and adm.tol_rel == 0.08 and adm.epochs == cfg.admm_epochs and not adm.final_certificate
+    assert adm.batch_size == 0 and adm.roa.sigma == 0.01 and adm.roa.beta == pytest.approx(1 - 2 * 0.01 * 0.002)
     assert cfg.pretrain_config().epochs == cfg.pretrain_epochs
     p = tmp_path / "train.yaml"
-    p.write_text("pretrain_epochs: 10\nadmm_epochs: 3\nmargin: 1e-7\nsolvers: [scs]\nvbar_scale: null\nseed: 4\n")
+    p.write_text("pretrain_epochs: 10\nadmm_epochs: 3\nsigma: 0.02\nsolvers: [scs]\ns1: 0.02\ns2: 0.005\nseed: 4\n")
     c = TrainConfig.from_yaml(p)
-    assert (c.pretrain_epochs, c.admm_epochs, c.margin, c.solvers, c.vbar_scale, c.seed) == (
-        10, 3, 1e-7, ("SCS",), None, 4)
+    assert (c.pretrain_epochs, c.admm_epochs, c.sigma, c.solvers, c.scales, c.seed) == (
+        10, 3, 0.02, ("SCS",), (0.02, 0.005), 4)
     assert TrainConfig.from_dict(c.to_dict()) == c
     assert TrainConfig.from_yaml(_yaml(tmp_path, "")) == TrainConfig()
 
@@ -113,6 +116,8 @@ def _yaml(tmp_path: Path, text: str) -> Path:
         ("admm_epochs: 0\n", "epochs: 0, expected >= 1"),
         ("solvers: [MOSEK]\n", "solvers is \\['MOSEK'\\], expected a non-empty list of CLARABEL, SCS"),
         ("val_fraction: 1.5\n", "val_fraction is 1.5, expected in \\(0, 1\\)"),
+        ("s1: 0.02\n", "s1, s2 are 0.02, None, expected both set or both null"),
+        ("sigma: 300\n", "sigma: 300.0 /s, expected < 1 / \\(2 dt\\)"),
         ("- 1\n- 2\n", "top level is list, expected a mapping"),
         ("rho: [1\n", "not valid YAML at line"),
     ],
@@ -143,7 +148,9 @@ def _check_artifacts(res, out: Path, paths: list[Path], pair: str) -> dict:
     assert 0 <= meta["heldout_rel_mse"] == pytest.approx(res.heldout_rel_mse)
     nom = meta["nominal_model"]
     assert nom["segment"] == 0 and np.array(nom["A_d"]).shape == (12, 12) and np.array(nom["B"]).shape == (12, 6)
-    assert cert["feasible"] == res.certificate.feasible and "teacher_lqr" in cert and "force_bound" in cert
+    assert cert["feasible"] == res.certificate.feasible and "teacher" in cert and "comparison" in cert
+    assert meta["admm"]["frobenius"] == [e["frobenius"] for e in res.admm.log]
+    assert meta["certify"]["vbar_scales"] == [list(res.admm.scales)]
     # The policy in the file is the one the result describes, in newtons.
     e = np.random.default_rng(0).uniform(-0.02, 0.02, size=(5, 12)) * SAFETY_BOX
     np.testing.assert_allclose(policy.batch(e), TanhPolicy(*res.admm.weights, policy.e_scale, policy.du_scale).batch(e))
@@ -156,54 +163,47 @@ def _check_artifacts(res, out: Path, paths: list[Path], pair: str) -> dict:
 
 def _check_certify(out: dict, res) -> None:
     assert CERTIFY_KEYS <= set(out), CERTIFY_KEYS - set(out)
-    assert ROA_KEYS <= set(out["teacher_lqr"])
+    assert ROA_KEYS <= set(out["teacher"])
     json.dumps(out, allow_nan=False)  # strictly JSON-able
-    # feasible exactly when the solver says optimal, the re-assembled LMI is positive definite
-    # and every sampled point verifies; otherwise a reason is given.
-    want = out["status"] == "optimal" and out["verified"] and (out["lmi_min_eig"] or 0.0) > 0
+    # accepted exactly when the solver says optimal, the certified decay rate is at least half the
+    # built-in one and every sampled point passes; otherwise a reason is given.
+    sigma = out["roa_config"]["sigma_per_s"]
+    want = (out["status"] == "optimal" and out["verify"].get("fraction") == 1.0
+            and (out["sigma_cert_per_s"] or -1.0) >= 0.5 * sigma)
     assert out["feasible"] == want
     assert out["feasible"] or out["reason"]
-    if out["verified"]:
-        assert out["verify_fraction"] == 1.0
     # Re-derived from the weights: the same answer as at the end of training.
-    assert out["matches_stored"]["feasible"]
+    assert out["matches_stored"]["agrees"], out["matches_stored"]
     assert out["feasible"] == res.certificate.feasible
-    if out["matches_stored"]["logdet_Q1_diff"] is not None:
-        assert abs(out["matches_stored"]["logdet_Q1_diff"]) < 1e-6
-    lqr = out["teacher_lqr"]
-    assert lqr["feasible"] == (lqr["status"] == "optimal" and lqr["verify_fraction"] == 1.0
-                               and (lqr["lmi_min_eig"] or 0.0) > 0)
-    if lqr["feasible"]:
-        assert len(lqr["semi_axes"]) == 12 and lqr["logdet_P"] == pytest.approx(-lqr["logdet_Q1"])
-    fb = out["force_bound"]
-    if fb["checked"]:
-        assert {"ok", "worst_violation_n", "fraction_ok", "on_certified_set"} <= set(fb)
-        assert fb["on_certified_set"] == out["feasible"]
-    else:
-        assert fb["reason"]
+    assert out["ok"] == (out["feasible"] and not out["search"]["widened"])
+    t = out["teacher"]
+    assert t["feasible"] == (t["status"] == "optimal" and t["verify"].get("fraction") == 1.0
+                             and (t["sigma_cert_per_s"] or -1.0) >= 0.5 * sigma)
+    if t["feasible"]:
+        assert len(t["semi_axes"]) == 12 and t["logdet_P"] == pytest.approx(-t["logdet_Q1"])
+        assert t["verify"]["n_fail_force"] == 0
 
 
-def test_train_end_to_end_small(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    # SCS is the only solver that answers the NN SDPs of this model; cap its iterations so the
-    # test stays short (statuses stay honest: "optimal_inaccurate" is never counted feasible).
-    monkeypatch.setattr(certificate_module, "SCS_MAX_ITERS", 2000)
-    logs = [write_go2_log(tmp_path / "a.mcap", "lfrh", 3, 300, 0.02, seed=0),
-            write_go2_log(tmp_path / "b.mcap", "lfrh", 2, 300, 0.02, seed=1)]
-    cfg = TrainConfig(pretrain_epochs=40, pretrain_lr=5e-3, patience=10, admm_epochs=2, max_iter=2, min_iter=2,
-                      n_verify=500, val_fraction=0.2)
+def test_train_end_to_end_small(tmp_path: Path) -> None:
+    # Enough samples that the pre-trained network's linearisation stabilises the plant (with 300
+    # per segment it does not: spectral radius 1.004, and no sector argument can certify it).
+    logs = [write_go2_log(tmp_path / "a.mcap", "lfrh", 3, 1500, 0.02, seed=0),
+            write_go2_log(tmp_path / "b.mcap", "lfrh", 2, 1500, 0.02, seed=1)]
+    cfg = TrainConfig(pretrain_epochs=300, pretrain_lr=5e-3, patience=30, admm_epochs=20, max_iter=1, min_iter=1,
+                      n_verify=500, val_fraction=0.2, s1=0.0177, s2=0.00625)
     t0 = time.perf_counter()
     res = train(logs, "lfrh", tmp_path / "out", cfg, progress=False)
     t_train = time.perf_counter() - t0
     _check_artifacts(res, tmp_path / "out", logs, "lfrh")
-    assert res.admm.n_iter == 2
+    assert res.admm.n_iter == 1
     assert res.heldout_rel_mse < 0.2  # a linear teacher on 2 % of the box: a fair fit after 40 epochs
     t0 = time.perf_counter()
     out = certify(res.model_path, n_verify=500)
     t_cert = time.perf_counter() - t0
     _check_certify(out, res)
     print(f"\ntrain {t_train:.1f} s ({res.seconds}), certify {t_cert:.1f} s; held-out rel. MSE "
-          f"{res.heldout_rel_mse:.3e}; NN feasible {out['feasible']} ({out['reason'] or 'verified'}), "
-          f"LQR feasible {out['teacher_lqr']['feasible']} log det P {out['teacher_lqr']['logdet_P']}")
+          f"{res.heldout_rel_mse:.3e}; NN accepted {out['feasible']} ({out['reason'] or 'verified'}), "
+          f"teacher accepted {out['teacher']['feasible']} log det P {out['teacher']['logdet_P']}")
 
 
 def test_certify_refuses_models_without_a_usable_nominal_model(tmp_path: Path) -> None:
@@ -239,7 +239,7 @@ def test_train_realistic(tmp_path: Path) -> None:
     """Default TrainConfig (Table IV with the CPU changes its docstring lists), unpatched solvers,
     ≈ 18 000 samples. Prints the figures the trainer report quotes."""
     logs = [write_go2_log(tmp_path / f"run{i}.mcap", "lfrh", 3, 3000, 0.02, seed=i) for i in range(2)]
-    cfg = TrainConfig(max_iter=30)
+    cfg = TrainConfig(max_iter=30, batch_size=4096)
     res = train(logs, "lfrh", tmp_path / "out", cfg, progress=False)
     _check_artifacts(res, tmp_path / "out", logs, "lfrh")
     out = certify(res.model_path)
@@ -248,7 +248,7 @@ def test_train_realistic(tmp_path: Path) -> None:
     print(f"\nrealistic: {res.seconds}, per macro-iteration {per_iter} s, converged {res.admm.converged} "
           f"after {res.admm.n_iter}; held-out rel. MSE pretrain {res.heldout_rel_mse_pretrain:.3e} -> "
           f"{res.heldout_rel_mse:.3e}")
-    print(json.dumps({k: out[k] for k in ("feasible", "reason", "status", "logdet_P", "semi_axes", "comparison",
-                                          "force_bound")}, indent=1))
-    print(json.dumps({k: out["teacher_lqr"][k] for k in ("feasible", "status", "logdet_P", "semi_axes")}, indent=1))
+    print(json.dumps({k: out[k] for k in ("feasible", "reason", "status", "logdet_P", "extent", "comparison")},
+                     indent=1))
+    print(json.dumps({k: out["teacher"][k] for k in ("feasible", "status", "logdet_P", "extent")}, indent=1))
     assert res.heldout_rel_mse < 0.05

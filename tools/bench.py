@@ -56,9 +56,9 @@ class BenchConfig:
         return 1 if self.quick else 2
 
     @property
-    def certify_scales(self) -> tuple[float, ...]:
-        """v-bar scales of the certificate search (quick: the first only, one SDP search)."""
-        return (0.0055,) if self.quick else (0.0055, 0.0028, 0.0014)
+    def certify_scales(self) -> list[tuple[float, float]]:
+        """Layer scales (s1, s2) of the certificate solves (quick: one SDP)."""
+        return [(0.0177, 0.00625)] if self.quick else [(0.0177, 0.00625), (0.0125, 0.0044)]
 
 
 def _pct(x: np.ndarray, q: float) -> float:
@@ -299,6 +299,7 @@ class BenchData:
     y_val: np.ndarray
     A_d: np.ndarray
     B_d: np.ndarray
+    u_d: np.ndarray  # (6,) [N] the nominal model's reference forces
     e_scale: np.ndarray
     du_scale: np.ndarray
     start: tuple[np.ndarray, np.ndarray, np.ndarray] | None
@@ -329,7 +330,8 @@ def recorded_data(cfg: BenchConfig, log: Path) -> BenchData:
     n = min(2000, len(ds.x_train))
     return BenchData(
         pair=pair, inputs=inputs, x=ds.x_train[:n], y=ds.y_train[:n], x_val=ds.x_val, y_val=ds.y_val,
-        A_d=ds.nominal.A_d, B_d=ds.nominal.B_d, e_scale=ds.e_scale, du_scale=ds.du_scale, start=None,
+        A_d=ds.nominal.A_d, B_d=ds.nominal.B_d, u_d=ds.nominal.u_d, e_scale=ds.e_scale, du_scale=ds.du_scale,
+        start=None,
         what=f"recorded two-leg inputs and {n} dataset samples of a teacher collect log ({pair})",
     )
 
@@ -360,6 +362,7 @@ def synthetic_data(cfg: BenchConfig, model_file: Path, n_train: int = 2000, n_va
         inputs=[(e[i], mass, inertia, r, u_d) for i in range(cfg.step_n)],
         x=x_all[:n_train], y=y_all[:n_train], x_val=x_all[-n_val:], y_val=y_all[-n_val:],
         A_d=np.asarray(nm["A_d"], dtype=float).reshape(12, 12), B_d=np.asarray(nm["B_d"], dtype=float).reshape(12, 6),
+        u_d=np.asarray(nm["u_d"], dtype=float).reshape(6),
         e_scale=net.e_scale, du_scale=net.du_scale, start=(net.W1, net.W2, net.W3),
         what=f"synthetic (quick): the nominal plant of {model_file.name}, e uniform within 0.3 % of the Table I box, "
         f"targets the teacher's unconstrained LQR answer; {n_train} samples, ADMM from the shipped weights",
@@ -429,52 +432,56 @@ def bench_steps(cfg: BenchConfig, data: BenchData) -> dict[str, Any]:
 
 
 def bench_trainer(cfg: BenchConfig, data: BenchData) -> dict[str, Any]:
-    """One ADMM macro-iteration and one certificate on a fixed small dataset."""
+    """ADMM macro-iterations and one certificate on a fixed small dataset."""
     from controller.nn_policy import TanhPolicy, load_model
+    from go2.constants import SAFETY_BOX
     from trainer.admm import AdmmConfig, admm_train
-    from trainer.certificate import solve_certificate
     from trainer.network import PretrainConfig, pretrain
+    from trainer.roa import Plant, RoaConfig, certify_network, policy_problem, quiet
 
     x, y = data.x, data.y
     k = cfg.admm_iters
-    acfg = AdmmConfig(epochs=10, max_iter=k, min_iter=k, vbar_scale=0.125, final_certificate=False)
+    roa = RoaConfig(n_verify=300 if cfg.quick else 1000)
+    acfg = AdmmConfig(epochs=10 if cfg.quick else 100, max_iter=k, min_iter=k, scales=cfg.certify_scales[0],
+                      roa=roa, final_certificate=False)
     if data.start is None:
         w, _hist = pretrain(x, y, PretrainConfig(epochs=cfg.pretrain_epochs, patience=10))
         start_note = f"{cfg.pretrain_epochs} pre-training epochs"
     else:
         w, start_note = data.start, "the given weights"
-    res = admm_train(
-        data.A_d, data.B_d, x, y, data.x_val, data.y_val, w, acfg, e_scale=data.e_scale, du_scale=data.du_scale
-    )
+    plants = [Plant(data.A_d, data.B_d, data.u_d)]
+    res = quiet(admm_train, plants, x, y, data.x_val, data.y_val, w, acfg, e_scale=data.e_scale,
+                du_scale=data.du_scale, box=SAFETY_BOX)
     per_iter = [float(row["seconds"]) for row in res.log]
     sdp = ", ".join(
         f"{row['status']} ({row['solver']}, {row.get('sdp_solves', 1)} solve(s), {row['sdp_seconds']:.1f} s)"
         for row in res.log
     )
-    # certify_s: the certificate of the shipped rflh network (the one a user re-derives), at the v-bar
-    # scale grid that `ultraslow certify` settles on for it, so the figure is one real SDP search.
+    # certify_s: the certificate of the shipped rflh network (the one a user re-derives) at fixed
+    # layer scales, so the figure is real SDP solves with verification.
     shipped = SHIPPED_MODELS / "rflh.npz"
     if shipped.is_file():
         pol, _c, meta = load_model(shipped)
         nm = meta["nominal_model"]
-        A_d, B_d = np.asarray(nm["A_d"]).reshape(12, 12), np.asarray(nm["B_d"]).reshape(12, 6)
+        cplants = [Plant(np.asarray(nm["A_d"]).reshape(12, 12), np.asarray(nm["B_d"]).reshape(12, 6),
+                         np.asarray(nm["u_d"], dtype=float).reshape(6))]
         what = "the shipped rflh network"
     else:
         pol = TanhPolicy(*res.weights, e_scale=data.e_scale, du_scale=data.du_scale)
-        A_d, B_d = data.A_d, data.B_d
-        what = "the bench's own 2-iteration network"
+        cplants = plants
+        what = "the bench's own network"
     t0 = time.perf_counter()
-    cert = solve_certificate(A_d, B_d, pol, scales=cfg.certify_scales, n_verify=300 if cfg.quick else 1000)
+    cert = quiet(certify_network, policy_problem(pol, cplants, roa, SAFETY_BOX), cfg.certify_scales, False)
     certify_s = time.perf_counter() - t0
     return {
         "phase2_macro_iter_s": float(np.median(per_iter)) if per_iter else float("nan"),
         "certify_s": certify_s,
         "_trainer": {
-            "how": f"{data.what}; start: {start_note}, 10 Adam epochs per macro-iteration, {k} macro-iteration(s) "
-            f"(median of their seconds, Adam + (Q, L) SDP; SDP steps: {sdp}; the initial (Q, L) step, not counted, "
-            f"{res.init.get('seconds', float('nan')):.1f} s); certify = solve_certificate of {what} over v-bar "
-            f"scales {'/'.join(f'{v:g}' for v in cfg.certify_scales)} incl. verification; feasible: {cert.feasible} "
-            f"({cert.reason or cert.status})",
+            "how": f"{data.what}; start: {start_note}, {acfg.epochs} full-batch Adam epochs per macro-iteration, "
+            f"{k} macro-iteration(s) (median of their seconds, Adam + (Q, L) SDP; SDP steps: {sdp}; the initial "
+            f"certificate and (Q, L) step, not counted, {res.init.get('seconds', float('nan')):.1f} s); certify = "
+            f"certify_network of {what} at (s1, s2) {cfg.certify_scales} incl. verification; accepted: "
+            f"{cert.feasible} ({cert.reason or cert.status})",
             "target": "<= 5 s (paper: ~20 s in MATLAB)",
         },
     }

@@ -618,10 +618,21 @@ def train(
 @app.command()
 def certify(
     model: Annotated[Path | None, typer.Argument(help="A model file (.npz); default: each shipped network.")] = None,
-    n_verify: Annotated[int, typer.Option("--n-verify", help="Sampled states for the numeric verification.")] = 4000,
+    n_verify: Annotated[int, typer.Option("--n-verify", help="Sampled states for the numeric verification "
+                                          "(count, >= 100).")] = 4000,
+    markdown: Annotated[Path | None, typer.Option(
+        "--markdown", help="Also write the figures as a markdown page here (e.g. docs/certificate.md), headed by "
+        "this command, the commit and the date, with each network's ADMM Frobenius curve as a PNG beside it.")] = None,
     json_: JsonOpt = False,
 ) -> None:
-    """Re-derive the Lyapunov/LMI certificate from the weights alone; verify it numerically."""
+    """Re-derive each network's Lyapunov/LMI certificate from its weights and stored plant alone.
+
+    The certificate has a decay rate built into the LMI and is accepted when the rate recovered
+    from (P, Λ) is at least half of it and every sampled state passes with the real network. The
+    force-limited linear teacher is certified by the same rule for comparison. Exit code 0 only
+    when every certificate is accepted at the scales it was trained for (no widened search) and
+    agrees with the one stored in its file; 1 otherwise (text and --json alike).
+    """
     from controller.nn_policy import ModelError
     from trainer.network import TrainError
     from trainer.pipeline import certify as do_certify
@@ -635,38 +646,57 @@ def certify(
         _fail(f"no MODEL given and no shipped networks in {SHIPPED_MODELS_DIR}")
     results = {}
     for p in paths:
+        say = None if json_ else (lambda m, p=p: typer.echo(f"  {p.stem}: {m}", err=True))
         try:
-            results[str(p)] = do_certify(p, n_verify=n_verify)
+            results[str(p)] = do_certify(p, n_verify=n_verify, progress=say)
         except (ModelError, TrainError) as exc:
             _fail(str(exc))
     if json_:
         typer.echo(json.dumps(results if model is None else results[str(model)], indent=2))
-        return
-    for p, r in results.items():
-        typer.echo(f"{p}:")
-        for k in (
-            "pair",
-            "feasible",
-            "reason",
-            "status",
-            "solver",
-            "lmi_min_eig",
-            "verified",
-            "verify_fraction",
-            "logdet_P",
-        ):
-            if k in r:
-                typer.echo(f"  {k:16s} {r[k]}")
-        if "semi_axes" in r:
-            typer.echo(f"  {'semi_axes':16s} {r['semi_axes']}")
-        if "teacher_lqr" in r:
-            typer.echo(f"  {'teacher logdet_P':16s} {r['teacher_lqr'].get('logdet_P')}")
-        if "comparison" in r:
-            typer.echo(f"  {'comparison':16s} {r['comparison']}")
-        if "force_bound" in r:
-            typer.echo(f"  {'force_bound':16s} {r['force_bound']}")
-    if any(not r.get("feasible") for r in results.values()):
+    else:
+        for p, r in results.items():
+            _print_certificate(p, r)
+    if markdown is not None:
+        from tools.docgen import header
+        from trainer.report import certificate_markdown
+
+        markdown.parent.mkdir(parents=True, exist_ok=True)
+        markdown.write_text(header("Certified regions of the shipped networks") + "\n"
+                            + certificate_markdown(results, markdown.parent))
+        if not json_:
+            typer.echo(f"wrote {markdown}")
+    if not all(r.get("ok") for r in results.values()):
         raise typer.Exit(1)
+
+
+def _fmt_extent(ext: Any) -> str:
+    if ext is None:
+        return "-"
+    e = [float(v) for v in ext]
+    return (f"p {e[0] * 1e3:.0f}/{e[1] * 1e3:.0f}/{e[2] * 1e3:.0f} mm, v {e[3]:.2f}/{e[4]:.2f}/{e[5]:.2f} m/s, "
+            f"R {e[6] * 1e3:.0f}/{e[7] * 1e3:.0f}/{e[8] * 1e3:.0f} mrad, w {e[9]:.2f}/{e[10]:.2f}/{e[11]:.2f} rad/s")
+
+
+def _print_certificate(path: str, r: dict) -> None:
+    """The text form of one ``trainer.pipeline.certify`` report."""
+    t = r.get("teacher", {})
+    c = r.get("comparison", {})
+    m = r.get("matches_stored", {})
+    s = r.get("search", {})
+    verdict = "ACCEPTED" if r.get("feasible") else f"NOT ACCEPTED: {r.get('reason')}"
+    lines = [
+        f"{path} ({r.get('pair')}): {verdict}",
+        f"  sigma_cert        {r.get('sigma_cert_per_s')} /s "
+        f"(built in {r.get('roa_config', {}).get('sigma_per_s')} /s)",
+        f"  lmi_min_eig       {r.get('lmi_min_eig')} (equilibrated, reported only)",
+        f"  layer scales      {r.get('vbar_scales')} ({s.get('note', '')})",
+        f"  verify            {r.get('verify')}",
+        f"  extent (network)  {_fmt_extent(r.get('extent'))}",
+        f"  extent (teacher)  {_fmt_extent(t.get('extent'))} ({'accepted' if t.get('feasible') else t.get('reason')})",
+        f"  volume ratio      {c.get('volume_ratio_nn_over_teacher')} (network / force-limited teacher)",
+        f"  matches stored    {m.get('agrees')} (log det diff {m.get('logdet_Q1_diff')}, P diff {m.get('P_rel_diff')})",
+    ]
+    typer.echo("\n".join(lines))
 
 
 def _sweep_progress(enabled: bool) -> Any:

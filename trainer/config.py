@@ -7,19 +7,18 @@ Defaults follow the paper's Table IV (batch 512, Adam, ρ = 4000, η_NN = 2000, 
   (``patience`` 50): on this shared 2-core CPU an epoch over 15 000 samples takes ≈ 0.13 s
   (≈ 0.7 s over the paper's 90 000), and the fit of a linear teacher stopped improving after
   ≈ 1300 epochs (held-out relative MSE 4.7e-4).
-* ``admm_epochs`` 50 (Table IV: 1500-3000 per macro-iteration): each ADMM Adam step also
-  evaluates the loop-transformed operator Ñ(W) (≈ 1.2 ms per 512-sample step here), so 1500
-  epochs over 80 000 samples would be ≈ 5 min of Adam per macro-iteration, next to ≈ 35 s for
-  its SDP. The weights are reused between macro-iterations (the paper's point); with 50 epochs
-  the held-out MSE stayed within 2.3× of its pre-trained value over five macro-iterations.
-* ``vbar_scale`` 0.125 fixed instead of a certificate search before ADMM: on the Go2 VBL model
-  Clarabel fails on every NN certificate SDP and SCS needs ≈ 30 s per SDP, so the 13-point
-  search would cost ≈ 7 min; on a pre-trained Go2 network that search gave log det Q1 = −21.1
-  at s = 0.125, −31.2 at 0.0625 and no solution above. ``None`` restores the search.
-* ``margin`` 1e-8 (certificate default 1e-6): at 500 Hz the Lyapunov slack of the teacher's
-  own closed loop is ≈ (1 − 0.9937²) · min eig Q1 ≈ 2e-6, so a 1e-6 margin eats half of it and
-  Clarabel returns "optimal_inaccurate" for the LQR ellipsoid; 1e-8 is above the solvers'
-  accuracy (1e-9 gave a negative re-assembled eigenvalue) and leaves the slack intact.
+* ``admm_batch_size`` 0: each ADMM Adam step takes the whole training set (Table IV: 512). The
+  network is 12-10-10-6, so a full-batch step over 80 000 samples costs a few milliseconds and
+  Table IV's 1500 epochs per macro-iteration run in seconds; the Frobenius curve saved with every
+  model (``<pair>_frobenius.png``, ``meta.admm.frobenius``) shows where the 0.08 criterion is met.
+* ``s1``, ``s2`` (the layer scales of the sector bounds, ``trainer.roa.sectors``): None searches
+  them by a certificate of the pre-trained network, and ADMM and the final certificate then use
+  the scales found, so the shipped certificate is the one the network was trained for.
+* ``init_model``: a model file (``.npz``) whose weights start ADMM instead of pre-training (its
+  output layer rescaled to this dataset's du_scale, so the start is the same function); the file
+  and its sha256 are recorded in the new model's metadata.
+* ``sigma`` 0.01 /s, ``eps`` 0.01: the decay built into the LMI (``trainer.roa``); a certificate
+  counts when its recovered decay rate is at least half of sigma.
 """
 
 from __future__ import annotations
@@ -33,7 +32,9 @@ from typing import Any
 import yaml
 
 from trainer.admm import AdmmConfig
+from trainer.certificate import CertificateError
 from trainer.network import PretrainConfig, TrainError
+from trainer.roa import RoaConfig
 
 KNOWN_SOLVERS = ("CLARABEL", "SCS")
 
@@ -48,6 +49,8 @@ class TrainConfig:
 
     # Dataset.
     val_fraction: float = 0.1  # share of samples held out, as whole segments
+    # Start: a model file whose weights replace pre-training (a warm start; "" pre-trains).
+    init_model: str = ""
     # Phase 1: MSE pre-training.
     pretrain_epochs: int = 2000
     pretrain_lr: float = 1e-3
@@ -57,15 +60,18 @@ class TrainConfig:
     rho: float = 4000.0
     eta_nn: float = 2000.0
     eta_roa: float = 100.0
-    admm_epochs: int = 50
+    admm_epochs: int = 1500
     admm_lr: float = 1e-3
+    admm_batch_size: int = 0  # 0: the whole training set per Adam step
     max_iter: int = 100
     min_iter: int = 2
     tol: float = 0.08  # relative change of the Frobenius term that stops ADMM
     perturb: float = 0.1
-    vbar_scale: float | None = 0.125
-    # Certificate.
-    margin: float = 1e-8
+    s1: float | None = None  # first-layer sector scale; None: searched (with s2) on the pre-trained weights
+    s2: float | None = None  # second-layer sector scale
+    # Certificate (trainer.roa).
+    sigma: float = 0.01  # decay rate built into the LMI [1/s]
+    eps: float = 0.01  # slack on the sector multipliers' block
     solvers: tuple[str, ...] = ("CLARABEL", "SCS")
     n_verify: int = 4000
     seed: int = 0
@@ -73,8 +79,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not 0.0 < self.val_fraction < 1.0:
             raise ConfigError(f"train config: val_fraction is {self.val_fraction}, expected in (0, 1)")
-        if not self.margin >= 0.0:
-            raise ConfigError(f"train config: margin is {self.margin}, expected >= 0")
+        if (self.s1 is None) != (self.s2 is None):
+            raise ConfigError(f"train config: s1, s2 are {self.s1}, {self.s2}, expected both set or both null")
         if self.n_verify < 1:
             raise ConfigError(f"train config: n_verify is {self.n_verify}, expected >= 1")
         if not self.solvers or any(s not in KNOWN_SOLVERS for s in self.solvers):
@@ -84,7 +90,7 @@ class TrainConfig:
             )
         try:  # the phase configs check their own fields; name ours in the message
             self.pretrain_config()
-            self.admm_config()
+            self.admm_config(roa=self.roa_config())
         except TrainError as exc:
             raise ConfigError(f"train config: {_our_name(str(exc))}") from None
 
@@ -94,12 +100,23 @@ class TrainConfig:
             patience=self.patience, seed=self.seed, progress=progress,
         )
 
-    def admm_config(self, progress: bool = False) -> AdmmConfig:
+    @property
+    def scales(self) -> tuple[float, float] | None:
+        return None if self.s1 is None or self.s2 is None else (self.s1, self.s2)
+
+    def roa_config(self, dt: float = 0.002) -> RoaConfig:
+        try:
+            return RoaConfig(sigma=self.sigma, eps=self.eps, dt=dt, solvers=tuple(self.solvers),
+                             n_verify=self.n_verify, seed=self.seed)
+        except CertificateError as exc:
+            raise ConfigError(f"train config: {exc}") from None
+
+    def admm_config(self, progress: bool = False, roa: RoaConfig | None = None) -> AdmmConfig:
         return AdmmConfig(
             rho=self.rho, eta_nn=self.eta_nn, eta_roa=self.eta_roa, epochs=self.admm_epochs, lr=self.admm_lr,
-            batch_size=self.batch_size, max_iter=self.max_iter, min_iter=self.min_iter, tol_rel=self.tol,
-            perturb=self.perturb, margin=self.margin, vbar_scale=self.vbar_scale, solvers=tuple(self.solvers),
-            seed=self.seed, progress=progress, final_certificate=False, n_verify=self.n_verify,
+            batch_size=self.admm_batch_size, max_iter=self.max_iter, min_iter=self.min_iter, tol_rel=self.tol,
+            perturb=self.perturb, scales=self.scales, roa=self.roa_config() if roa is None else roa,
+            seed=self.seed, progress=progress, final_certificate=False,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -158,7 +175,7 @@ def _coerce(source: str, key: str, value: Any, default: Any) -> Any:
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
             raise ConfigError(f"{where} is {value!r}, expected a list of solver names ({', '.join(KNOWN_SOLVERS)})")
         return tuple(v.upper() for v in value)
-    if key == "vbar_scale" and value is None:
+    if key in ("s1", "s2") and value is None:
         return None
     if isinstance(default, bool):
         if not isinstance(value, bool):
@@ -168,14 +185,14 @@ def _coerce(source: str, key: str, value: Any, default: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where} is {value!r}, expected an integer")
         return value
-    if isinstance(default, float) or key == "vbar_scale":
+    if isinstance(default, float) or key in ("s1", "s2"):
         if isinstance(value, str):  # YAML 1.1 reads 1e-8 (no dot) as a string
             try:
                 value = float(value)
             except ValueError:
                 pass
         if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            kind = "a finite number or null (search)" if key == "vbar_scale" else "a finite number"
+            kind = "a finite number or null (search)" if key in ("s1", "s2") else "a finite number"
             raise ConfigError(f"{where} is {value!r}, expected {kind}")
         return float(value)
     return value

@@ -211,25 +211,29 @@ def mse(weights: Weights, x: np.ndarray, y: np.ndarray) -> float:
     return float(np.mean((pred - np.asarray(y)) ** 2))
 
 
-def transformed_operator_torch(
-    W1: torch.Tensor, W2: torch.Tensor, W3: torch.Tensor, x_box: torch.Tensor, vbar_scale: float
+def tied_operator_torch(
+    W1: torch.Tensor, W2: torch.Tensor, W3: torch.Tensor, x_box: torch.Tensor, s1: float, s2: float
 ) -> torch.Tensor:
-    """Ñ(W) = [[Ñ_ux, Ñ_uw], [Ñ_vx, Ñ_vw]] (differentiable), same maths as
-    ``trainer.certificate.vbar_from_scale`` + ``loop_transform`` + ``stack_operator``.
+    """Ñ(W) with the layer-tied sector bounds of ``trainer.roa.sectors`` (differentiable): v̄1 =
+    s1·|W1| x_box, g = W2 C1 W1, v̄2 = s2·|g| x_box + |W2| (r1 ⊙ v̄1), α = tanh(v̄)/v̄; then the
+    loop transformation of ``trainer.certificate.loop_transform``. Same maths as the numpy path
+    (``tests/test_roa.py`` compares them)."""
 
-    v̄1 = max(s·|W1| x_box, V_BAR_MIN), v̄2 = max(|W2| tanh(v̄1), V_BAR_MIN), α = tanh(v̄)/v̄.
-    """
+    def alpha_of(v: torch.Tensor) -> torch.Tensor:
+        small = v < 1e-4
+        safe = torch.where(small, torch.ones_like(v), v)
+        return torch.where(small, 1.0 - v**2 / 3.0 + 2.0 * v**4 / 15.0, torch.tanh(safe) / safe)
+
     n1, n_x = W1.shape
     n2 = W2.shape[0]
     n_u = W3.shape[0]
     n_phi = n1 + n2
     dt = W1.dtype
-    v1 = torch.clamp(vbar_scale * (W1.abs() @ x_box), min=V_BAR_MIN)
-    v2 = torch.clamp(W2.abs() @ torch.tanh(v1), min=V_BAR_MIN)
-    v = torch.cat([v1, v2])
-    small = v < 1e-4
-    safe = torch.where(small, torch.ones_like(v), v)
-    alpha = torch.where(small, 1.0 - v**2 / 3.0 + 2.0 * v**4 / 15.0, torch.tanh(safe) / safe)
+    v1 = torch.clamp(s1 * (W1.abs() @ x_box), min=V_BAR_MIN)
+    a1 = alpha_of(v1)
+    g = W2 @ (((1.0 + a1) / 2.0)[:, None] * W1)
+    v2 = torch.clamp(s2 * (g.abs() @ x_box), min=V_BAR_MIN) + W2.abs() @ (((1.0 - a1) / 2.0) * v1)
+    alpha = torch.cat([a1, alpha_of(v2)])
     sp = (alpha + 1.0) / 2.0
     sm = (1.0 - alpha) / 2.0
     N_vx = torch.cat([W1, torch.zeros((n2, n_x), dtype=dt)], dim=0)

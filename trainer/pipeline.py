@@ -22,7 +22,6 @@ import hashlib
 import json
 import math
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,18 +29,28 @@ from typing import Any
 
 import numpy as np
 
-from controller.nn_policy import TanhPolicy, load_model, save_model
+from controller.nn_policy import ModelError, TanhPolicy, load_model, save_model
 from controller.vbl import VblError, lqr_weights, riccati
-from go2.constants import F_MAX, F_MIN, MU_DEFAULT, N_DU, N_E
+from go2.constants import N_DU, N_E, SAFETY_BOX
 from trainer.admm import AdmmResult, admm_train
-from trainer.certificate import Certificate, force_bound_check, lqr_certificate, solve_certificate, zoh
+from trainer.certificate import zoh
 from trainer.config import TrainConfig
 from trainer.dataset import load_dataset
+from trainer.family import FamilySpec, certified_family
 from trainer.network import TrainError, pretrain
 from trainer.plots import plot_frobenius
+from trainer.roa import (
+    Plant,
+    RoaCertificate,
+    RoaConfig,
+    certify_linear,
+    certify_network,
+    compare,
+    policy_problem,
+    quiet,
+)
 
 TRAINED_BY = "trainer.pipeline.train"
-FORCE_BOUND_SAMPLES = 4000
 
 
 # ---------------------------------------------------------------------------------------------
@@ -93,97 +102,71 @@ def teacher_gain(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.linalg.solve(R, B.T @ P)
 
 
-def _roa(cert: Certificate) -> dict[str, Any]:
+def _summary(cert: RoaCertificate) -> dict[str, Any]:
+    """What every certificate report gives, network or teacher (JSON-ready after ``_jsonable``)."""
     return {
         "feasible": cert.feasible,
         "reason": cert.reason,
         "status": cert.status,
         "solver": cert.solver,
+        "sigma_cert_per_s": cert.sigma_cert,
         "lmi_min_eig": cert.lmi_min_eig,
-        "verified": cert.verified,
-        "verify_fraction": cert.verify_fraction,
-        "logdet_P": cert.logdet_P,
+        "verified": bool(cert.verify.get("fraction") == 1.0),
+        "verify": cert.verify,
         "logdet_Q1": cert.logdet_Q1,
+        "logdet_P": -cert.logdet_Q1 if np.isfinite(cert.logdet_Q1) else None,
         "semi_axes": cert.semi_axes,
         "extent": cert.extent,
+        "plants": cert.plants,
         "seconds": cert.seconds,
     }
 
 
 def certificate_report(
     policy: TanhPolicy,
+    plants: Sequence[Plant],
     A: np.ndarray,
     B: np.ndarray,
-    A_d: np.ndarray,
-    B_d: np.ndarray,
-    u_d: np.ndarray,
-    scales: Sequence[float] | None,
-    margin: float,
-    solvers: Sequence[str],
-    n_verify: int = 4000,
-    seed: int = 0,
-) -> tuple[dict[str, Any], Certificate, Certificate]:
-    """NN certificate, the teacher's LQR ellipsoid and the force-bound check -> (report, nn, lqr).
-
-    scales: v̄ scales searched by ``solve_certificate`` (None: its default search).
-    The report is JSON-ready; ``feasible`` is the NN certificate's (optimal status, positive
-    re-assembled LMI eigenvalue and every sampled point verified).
-    """
+    roa: RoaConfig,
+    scales: Sequence[tuple[float, float]] | None,
+    widen: bool = True,
+    progress: Any = None,
+    family: tuple[float, np.ndarray, np.ndarray] | None = None,
+) -> tuple[dict[str, Any], RoaCertificate, RoaCertificate]:
+    """The network's certificate (``trainer.roa.certify_network`` at ``scales``, widened to the grid
+    only if they admit none, and then said so), the force-limited linear teacher's by the same rule
+    on the nominal plant (plants[0]; its LQR gain from the continuous A, B), and their comparison.
+    family: (mass [kg], inertia (3, 3), r_feet (2, 3)) of the nominal model: then also the largest
+    scaled ``trainer.family.FamilySpec`` whose every vertex the certificate's (P, Λ) certifies.
+    Returns (JSON-ready report, network certificate, teacher certificate)."""
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # inaccuracy is in the status
-        cert = solve_certificate(A_d, B_d, policy, margin=margin, solvers=tuple(solvers), n_verify=n_verify,
-                                 seed=seed, scales=None if scales is None else tuple(scales))
-        K = teacher_gain(A, B)
-        lqr = lqr_certificate(A_d, B_d, K, margin=margin, solvers=tuple(solvers), n_verify=n_verify, seed=seed)
-    report: dict[str, Any] = _roa(cert)
+    prob = policy_problem(policy, plants, roa, SAFETY_BOX)
+    cert = quiet(certify_network, prob, None if scales is None else [tuple(s) for s in scales], widen, progress)
+    K = teacher_gain(A, B)
+    teacher = quiet(certify_linear, [plants[0]], K, np.asarray(policy.e_scale, dtype=float), SAFETY_BOX, roa)
+    report: dict[str, Any] = _summary(cert)
     report.update(
-        coordinates="x = e / SAFETY_BOX (log det P, log det Q1); semi_axes, extent in physical units",
-        vbar_scale=cert.vbar_scale,
-        vbar_scales_searched=None if scales is None else list(scales),
-        margin=margin,
-        n_verify=n_verify,
-        teacher_lqr=_roa(lqr),
+        rule=("decay built into the LMI (sigma), accepted when the certified decay rate from (P, Lambda) is >= "
+              f"{roa.accept_fraction:g} sigma and every sampled state passes with the real network"),
+        coordinates="x = e / e_scale (P, Q1, log det); semi_axes, extent in physical units [m, m/s, rad, rad/s]",
+        vbar_scales=None if cert.s1 is None else [cert.s1, cert.s2],
+        search=cert.search,
+        roa_config=roa.to_dict(),
+        teacher=_summary(teacher),
+        comparison=compare(cert, teacher),
     )
-    report["teacher_lqr"]["K"] = K
-    comparable = cert.feasible and lqr.feasible
-    d = cert.logdet_Q1 - lqr.logdet_Q1 if np.isfinite(cert.logdet_Q1) and np.isfinite(lqr.logdet_Q1) else None
-    report["comparison"] = {
-        "comparable": comparable,
-        "note": "" if comparable else "one or both certificates infeasible: the figures compare solver outputs only",
-        "logdet_Q1_nn_minus_lqr": d,
-        "volume_ratio_nn_over_lqr": None if d is None else math.exp(min(d / 2.0, 700.0)),
-        "nn_roa_larger": None if d is None else bool(d > 0),
-    }
-    if cert.P is None:  # no positive-definite Q1: nothing to sample
-        report["force_bound"] = {"checked": False, "reason": f"no ellipsoid to sample ({cert.reason})"}
+    report["teacher"]["K"] = K
+    report["teacher"]["what"] = ("the teacher's LQR feedback, linear, kept inside the Table I box and the whole force "
+                                 "set (f_z >= f_min, f_z <= f_max, friction pyramid) on the nominal plant")
+    report["volume_ratio_nn_over_teacher"] = report["comparison"]["volume_ratio_nn_over_teacher"]
+    if family is not None and cert.feasible:
+        mass, inertia, r_feet = family
+        fam = certified_family(cert, prob, plants[0], mass, inertia, r_feet, roa.dt, FamilySpec())
+        report["family"] = fam
     else:
-        fb = force_bound_check(cert, policy, u_d, MU_DEFAULT, F_MIN, F_MAX, n_samples=FORCE_BOUND_SAMPLES, seed=seed)
-        report["force_bound"] = {
-            "checked": True,
-            "on_certified_set": cert.feasible,
-            "ok": fb.ok,
-            "worst_violation_n": fb.worst_violation_n,
-            "fraction_ok": fb.fraction_ok,
-            "worst_e": fb.worst_e,
-            "n_samples": fb.n_samples,
-            "mu": MU_DEFAULT,
-            "f_min_n": F_MIN,
-            "f_max_n": F_MAX,
-            "u_d": u_d,
-        }
+        report["family"] = {"family": None, "tried": [], "method": "not checked (no accepted certificate)"}
     report["seconds"] = time.perf_counter() - t0
-    return _jsonable(report), cert, lqr
-
-
-def _final_scales(s: float) -> list[float]:
-    """The final certificate's v̄ scales: the ADMM scale and one 2^±1/2 step (as admm_train does)."""
-    return sorted({min(1.0, s * 2.0**0.5), s, s / 2.0**0.5}, reverse=True)
-
-
-# ---------------------------------------------------------------------------------------------
-# train
-# ---------------------------------------------------------------------------------------------
+    return _jsonable(report), cert, teacher
 
 
 @dataclass
@@ -192,8 +175,8 @@ class TrainResult:
     model_path: Path
     log_path: Path
     plot_path: Path
-    certificate: Certificate
-    teacher_lqr: Certificate
+    certificate: RoaCertificate
+    teacher: RoaCertificate
     report: dict[str, Any]  # certificate_report (JSON-ready)
     heldout_rel_mse: float
     heldout_rel_mse_pretrain: float
@@ -212,11 +195,12 @@ class TrainResult:
             "plot": str(self.plot_path),
             "feasible": r["feasible"],
             "reason": r["reason"],
-            "logdet_P": r["logdet_P"],
-            "teacher_lqr_logdet_P": r["teacher_lqr"]["logdet_P"],
-            "teacher_lqr_feasible": r["teacher_lqr"]["feasible"],
-            "comparison": r["comparison"],
-            "force_bound_ok": r["force_bound"].get("ok"),
+            "sigma_cert_per_s": r["sigma_cert_per_s"],
+            "vbar_scales": r["vbar_scales"],
+            "search_widened": r["search"].get("widened"),
+            "extent": r["extent"],
+            "teacher_extent": r["teacher"]["extent"],
+            "volume_ratio_nn_over_teacher": r["volume_ratio_nn_over_teacher"],
             "heldout_rel_mse": self.heldout_rel_mse,
             "heldout_rel_mse_pretrain": self.heldout_rel_mse_pretrain,
             "admm_iterations": self.admm.n_iter,
@@ -224,6 +208,31 @@ class TrainResult:
             "counts": self.counts,
             "seconds": self.seconds,
         })
+
+
+# ---------------------------------------------------------------------------------------------
+# train
+# ---------------------------------------------------------------------------------------------
+
+
+def _warm_start(path: Path, pair: str, du_scale: np.ndarray) -> tuple[tuple[np.ndarray, ...], dict[str, Any]]:
+    """The weights of a model file of the same pair, its output layer rescaled to ``du_scale``."""
+    try:
+        policy, _, meta = load_model(path)
+    except ModelError as exc:
+        raise TrainError(f"init_model: {exc}") from None
+    if meta.get("pair") != pair:
+        raise TrainError(f"init_model: {str(path)!r} is a network of pair {meta.get('pair')!r}, expected {pair!r}")
+    if policy.n_u != du_scale.shape[0]:
+        raise TrainError(f"init_model: {str(path)!r} has {policy.n_u} outputs, expected {du_scale.shape[0]}")
+    W3 = policy.W3 * (np.asarray(policy.du_scale, dtype=float) / du_scale)[:, None]
+    return (policy.W1.copy(), policy.W2.copy(), W3), {"path": str(path), "sha256": sha256_file(path)}
+
+
+def nominal_plants(nom: Any) -> list[Plant]:
+    """The plants a network is certified over: the dataset's nominal model."""
+    return [Plant(np.asarray(nom.A_d, dtype=float), np.asarray(nom.B_d, dtype=float),
+                  np.asarray(nom.u_d, dtype=float), "nominal")]
 
 
 def train(
@@ -236,8 +245,8 @@ def train(
     """Train and certify the network of ``pair`` from collect logs; write the three artifacts to out_dir.
 
     Raises TrainError subclasses (one line): DatasetError for the logs, ConfigError, AdmmError
-    when the initial (Q, L) SDP has no usable solution. An infeasible final certificate is not an
-    error: the file says ``feasible: false`` with the reason, and so does the result.
+    when the initial (Q, L) SDP has no usable solution. A final certificate that is not accepted is
+    not an error: the file says ``feasible: false`` with the reason, and so does the result.
     """
     cfg = TrainConfig() if cfg is None else cfg
     out_dir = Path(out_dir)
@@ -260,35 +269,56 @@ def train(
     say(f"  {c['samples_train']} training / {c['samples_val']} held-out samples "
         f"({c['segments_train']} / {c['segments_val']} segments, split by {c['split']}); "
         f"nominal segment {ds.nominal.segment} of {Path(ds.nominal.file).name}")
+    nom = ds.nominal
+    roa = cfg.roa_config(nom.dt)
+    plants = nominal_plants(nom)
 
     t0 = time.perf_counter()
-    say("[bold]phase 1[/bold]: MSE pre-training")
-    W0, history = pretrain(ds.x_train, ds.y_train, cfg.pretrain_config(progress))
+    init_from: dict[str, Any] | None = None
+    if cfg.init_model:
+        W0, init_from = _warm_start(Path(cfg.init_model), pair, ds.du_scale)
+        history: list[dict] = []
+        say(f"[bold]phase 1[/bold]: warm start from {cfg.init_model} (no pre-training)")
+    else:
+        say("[bold]phase 1[/bold]: MSE pre-training")
+        W0, history = pretrain(ds.x_train, ds.y_train, cfg.pretrain_config(progress))
     seconds["pretrain"] = time.perf_counter() - t0
     pol0 = TanhPolicy(*W0, e_scale=ds.e_scale, du_scale=ds.du_scale)
     rel_pre, _ = relative_mse(pol0, ds.e_val, ds.du_val)
     say(f"  {len(history)} epochs, {seconds['pretrain']:.1f} s, held-out relative MSE {rel_pre:.3e}")
+    if init_from is not None:
+        init_from["heldout_rel_mse"] = rel_pre
 
     t0 = time.perf_counter()
-    say("[bold]phase 2[/bold]: ADMM with the LMI terms")
-    nom = ds.nominal
-    res = admm_train(nom.A_d, nom.B_d, ds.x_train, ds.y_train, ds.x_val, ds.y_val, W0,
-                     cfg.admm_config(progress), e_scale=ds.e_scale, du_scale=ds.du_scale)
+    say("[bold]phase 2[/bold]: ADMM with the LMI terms" + (
+        f" at (s1, s2) = {cfg.scales}" if cfg.scales else " (layer scales from a certificate search first)"))
+    ckpt = out_dir / f"{pair}_admm_log.jsonl"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt.write_text("")
+
+    def on_iteration(entry: dict, W: Any) -> None:
+        with ckpt.open("a") as f:
+            f.write(json.dumps(_jsonable(entry)) + "\n")
+
+    res = quiet(admm_train, plants, ds.x_train, ds.y_train, ds.x_val, ds.y_val, W0,
+                cfg.admm_config(progress, roa), e_scale=ds.e_scale, du_scale=ds.du_scale, box=SAFETY_BOX,
+                on_iteration=on_iteration)
     seconds["admm"] = time.perf_counter() - t0
     policy = TanhPolicy(*res.weights, e_scale=ds.e_scale, du_scale=ds.du_scale)
     rel, rel_per = relative_mse(policy, ds.e_val, ds.du_val)
-    say(f"  {res.n_iter} macro-iterations ({'converged' if res.converged else 'not converged'}), "
-        f"{seconds['admm']:.1f} s, held-out relative MSE {rel:.3e}")
+    say(f"  {res.n_iter} macro-iterations ({'converged' if res.converged else 'not converged'}) at (s1, s2) = "
+        f"{res.scales}, {seconds['admm']:.1f} s, held-out relative MSE {rel:.3e}")
 
     t0 = time.perf_counter()
-    say("[bold]final[/bold]: certificate (L = ÑQ fixed), teacher LQR ellipsoid, force bounds")
-    scales = _final_scales(res.vbar_scale)
-    report, cert, lqr = certificate_report(policy, nom.A, nom.B, nom.A_d, nom.B_d, nom.u_d, scales,
-                                           cfg.margin, cfg.solvers, cfg.n_verify, cfg.seed)
+    say("[bold]final[/bold]: certificate (L = ÑQ fixed) at the trained scales, force-limited teacher, comparison")
+    report, cert, teacher = certificate_report(policy, plants, nom.A, nom.B, roa, [res.scales], widen=True,
+                                               progress=(lambda m: say(f"  {m}")) if progress else None,
+                                               family=(nom.mass, nom.inertia, nom.r_feet_world))
     seconds["certificate"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_start
-    say(f"  feasible: {report['feasible']} {report['reason']}; log det P {report['logdet_P']} "
-        f"(teacher LQR {report['teacher_lqr']['logdet_P']}, feasible {report['teacher_lqr']['feasible']})")
+    say(f"  feasible: {report['feasible']} {report['reason']}; sigma_cert {report['sigma_cert_per_s']} /s; "
+        f"extent {np.round(cert.extent, 3).tolist() if cert.extent is not None else None}; "
+        f"volume / teacher {report['volume_ratio_nn_over_teacher']}")
 
     meta = {
         "pair": pair,
@@ -305,29 +335,35 @@ def train(
         "heldout_rel_mse_pretrain": rel_pre,
         "pretrain": {"epochs_run": len(history),
                      "best_val_mse": min((h["val_mse"] for h in history), default=None)},
-        "admm": {"n_iter": res.n_iter, "converged": res.converged, "vbar_scale": res.vbar_scale,
-                 "init": res.init, "init_mse_val": res.init_mse_val},
-        "certify": {"vbar_scales": scales, "margin": cfg.margin, "solvers": list(cfg.solvers), "seed": cfg.seed},
+        "init_model": init_from,
+        "admm": {"n_iter": res.n_iter, "converged": res.converged, "scales": list(res.scales),
+                 "init": res.init, "init_mse_val": res.init_mse_val,
+                 "frobenius": [e["frobenius"] for e in res.log],
+                 "curve": [{k: e[k] for k in ("iter", "frobenius", "rel_change", "mse_train", "mse_val", "logdet_Q1",
+                                              "status")} for e in res.log]},
+        "certify": {"vbar_scales": [list(res.scales)], "roa": roa.to_dict()},
+        # The plants beyond the nominal one the certificate covers (None: the nominal plant only;
+        # the selector then keeps the nominal tolerance). See trainer.family.certified_family.
+        "certified_family": report["family"]["family"],
         "seconds": seconds,
         "config": cfg.to_dict(),
     }
-    cert_dict = {**cert.to_dict(), "teacher_lqr": report["teacher_lqr"], "comparison": report["comparison"],
-                 "force_bound": report["force_bound"]}
-    out_dir.mkdir(parents=True, exist_ok=True)
+    cert_dict = {**cert.to_dict(), "teacher": report["teacher"], "comparison": report["comparison"]}
     model_path = save_model(out_dir / f"{pair}.npz", policy, _jsonable(cert_dict), _jsonable(meta))
     log_path = out_dir / f"{pair}_train_log.json"
     log_doc = {
         "pair": pair,
         "converged": res.converged,
         "n_iter": res.n_iter,
-        "vbar_scale": res.vbar_scale,
+        "scales": list(res.scales),
         "tol_rel": cfg.tol,
         "init": res.init,
         "iterations": res.log,
         "pretrain": history,
         "heldout_rel_mse": rel,
         "heldout_rel_mse_pretrain": rel_pre,
-        "certificate": {k: report[k] for k in ("feasible", "reason", "status", "solver", "logdet_P")},
+        "certificate": {k: report[k] for k in ("feasible", "reason", "status", "solver", "sigma_cert_per_s",
+                                               "logdet_P", "extent", "volume_ratio_nn_over_teacher")},
         "seconds": seconds,
     }
     log_path.write_text(json.dumps(_jsonable(log_doc), indent=1, allow_nan=False))
@@ -337,14 +373,9 @@ def train(
     say(f"  wrote {model_path}, {log_path.name}, {plot_path.name} ({seconds['total']:.1f} s in all)")
     return TrainResult(
         pair=pair, model_path=model_path, log_path=log_path, plot_path=plot_path, certificate=cert,
-        teacher_lqr=lqr, report=report, heldout_rel_mse=rel, heldout_rel_mse_pretrain=rel_pre,
+        teacher=teacher, report=report, heldout_rel_mse=rel, heldout_rel_mse_pretrain=rel_pre,
         counts=ds.counts, seconds=seconds, admm=res, pretrain_history=history,
     )
-
-
-# ---------------------------------------------------------------------------------------------
-# certify
-# ---------------------------------------------------------------------------------------------
 
 
 def _meta_array(path: Path, nom: dict, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -360,16 +391,30 @@ def _meta_array(path: Path, nom: dict, name: str, shape: tuple[int, ...]) -> np.
     return a
 
 
-def certify(model_path: str | Path, n_verify: int = 4000) -> dict[str, Any]:
+def _stored_scales(path: Path, spec: dict) -> list[tuple[float, float]] | None:
+    scales = spec.get("vbar_scales")
+    if scales is None:
+        return None
+    ok = isinstance(scales, list) and all(
+        isinstance(s, list) and len(s) == 2 and all(isinstance(v, int | float) and 0 < v <= 1 for v in s)
+        for s in scales)
+    if not ok:
+        raise TrainError(f"model {str(path)!r}: meta.certify.vbar_scales is {scales!r}, "
+                         "expected a list of [s1, s2] pairs, each in (0, 1]")
+    return [(float(a), float(b)) for a, b in scales]
+
+
+def certify(model_path: str | Path, n_verify: int = 4000, progress: Any = None) -> dict[str, Any]:
     """Re-derive the certificate of a model file from its weights and stored nominal model alone.
 
-    Uses the file's W1..W3, e_scale, du_scale and ``meta.nominal_model`` (A, B, dt, A_d, B_d,
-    u_d; A_d, B_d must equal zoh(A, B, dt)); the v̄ scales, margin and solvers recorded by
-    ``train`` (``meta.certify``) or the certificate's default search. The stored certificate is
-    only compared with, never used. Returns a JSON-ready dict: feasible, reason, status, solver,
-    lmi_min_eig, verified, verify_fraction, logdet_P, logdet_Q1, semi_axes, extent (physical),
-    teacher_lqr {...}, comparison {...}, force_bound {...}, matches_stored {...}, model, pair.
-    Raises ModelError (bad file) or TrainError (metadata without a usable nominal model).
+    Uses the file's W1..W3, e_scale, du_scale and ``meta.nominal_model`` (A, B, dt, A_d, B_d, u_d;
+    A_d, B_d must equal zoh(A, B, dt)), the layer scales recorded by ``train``
+    (``meta.certify.vbar_scales``; none recorded: a grid search) and its certificate rule
+    (``meta.certify.roa``; default ``RoaConfig``). The stored certificate is only compared with,
+    never used. A search that had to widen beyond the recorded scales says so (``search.widened``).
+    Returns a JSON-ready dict: the report of ``certificate_report`` plus ``matches_stored``
+    {agrees, feasible, logdet_Q1_diff, P_rel_diff} and ``ok`` (feasible, not widened, and agrees
+    with the stored one). Raises ModelError (bad file) or TrainError (unusable metadata).
     """
     path = Path(model_path)
     policy, stored, meta = load_model(path)
@@ -390,31 +435,41 @@ def certify(model_path: str | Path, n_verify: int = 4000) -> dict[str, Any]:
         raise TrainError(f"model {str(path)!r}: meta.nominal_model.A_d, B_d differ from zoh(A, B, dt = {dt})")
     raw_spec = meta.get("certify")
     spec: dict[str, Any] = raw_spec if isinstance(raw_spec, dict) else {}
-    defaults = TrainConfig()
-    scales = spec.get("vbar_scales")
-    if scales is not None and (not isinstance(scales, list) or not all(isinstance(s, int | float) and s > 0
-                                                                       for s in scales)):
-        raise TrainError(f"model {str(path)!r}: meta.certify.vbar_scales is {scales!r}, expected a list of numbers > 0")
-    margin = float(spec.get("margin", defaults.margin))
-    solvers = tuple(spec.get("solvers", defaults.solvers))
-    report, _, _ = certificate_report(policy, A, B, A_z, B_z, u_d, scales, margin, solvers, n_verify,
-                                      int(spec.get("seed", 0)))
-    report["vbar_search"] = "scales recorded by train" if scales is not None else "default grid search"
-    if scales is not None and not report["feasible"]:
-        # The recorded v-bar scales (those ADMM trained at) admit no certificate: search the full grid.
-        # The sector scale is a parameter of the certificate, not of the network, so this is the same
-        # question asked more widely; the output says which search answered.
-        first_reason = report.get("reason")
-        report, _, _ = certificate_report(policy, A, B, A_z, B_z, u_d, None, margin, solvers, n_verify,
-                                          int(spec.get("seed", 0)))
-        report["vbar_search"] = f"default grid search (the recorded scales {scales} gave: {first_reason})"
+    scales = _stored_scales(path, spec)
+    roa_raw = spec.get("roa") if isinstance(spec.get("roa"), dict) else {}
+    try:
+        roa = RoaConfig(sigma=float(roa_raw.get("sigma_per_s", 0.01)), eps=float(roa_raw.get("eps", 0.01)),
+                        dt=float(dt), accept_fraction=float(roa_raw.get("accept_fraction", 0.5)),
+                        force_rows=bool(roa_raw.get("force_rows", True)), n_verify=n_verify,
+                        seed=int(roa_raw.get("seed", 0)))
+    except (TypeError, ValueError) as exc:
+        raise TrainError(f"model {str(path)!r}: meta.certify.roa is not usable ({exc})") from None
+    plants = [Plant(A_z, B_z, u_d, "nominal")]
+    fam = None
+    if all(k in nom for k in ("mass", "inertia", "r_feet_world")):
+        fam = (float(nom["mass"]), _meta_array(path, nom, "inertia", (3, 3)), _meta_array(path, nom, "r_feet_world",
+                                                                                          (2, 3)))
+    report, cert, _ = certificate_report(policy, plants, A, B, roa, scales, widen=True, progress=progress,
+                                         family=fam)
     s_ld = stored.get("logdet_Q1")
     r_ld = report["logdet_Q1"]
+    P_diff = None
+    if stored.get("P") is not None and cert.P is not None:
+        Ps = np.asarray(stored["P"], dtype=float)
+        P_diff = float(np.linalg.norm(Ps - cert.P) / np.linalg.norm(cert.P))
+    ld_diff = None if s_ld is None or r_ld is None else float(r_ld - s_ld)
+    report["family_matches_stored"] = report["family"]["family"] == meta.get("certified_family")
+    agrees = (stored.get("feasible") == report["feasible"] and report["family_matches_stored"]
+              and (not report["feasible"] or (ld_diff is not None and abs(ld_diff) <= 1e-3
+                                              and P_diff is not None and P_diff <= 1e-3)))
     report["matches_stored"] = {
-        "feasible": stored.get("feasible") == report["feasible"],
+        "agrees": bool(agrees),
         "stored_feasible": stored.get("feasible"),
-        "logdet_Q1_diff": None if s_ld is None or r_ld is None else float(r_ld - s_ld),
+        "logdet_Q1_diff": ld_diff,
+        "P_rel_diff": P_diff,
+        "tolerance": "|log det Q1 diff| <= 1e-3 and ||P_stored - P|| / ||P|| <= 1e-3",
     }
+    report["ok"] = bool(report["feasible"] and agrees and not report["search"].get("widened"))
     report["model"] = str(path)
     report["pair"] = meta.get("pair")
     return _jsonable(report)
