@@ -184,6 +184,26 @@ def _check_certify(out: dict, res) -> None:
         assert t["verify"]["n_fail_force"] == 0
 
 
+def _check_certify_exit_codes(model: Path, tmp_path: Path) -> None:
+    """`ultraslow certify` exits 0 only when the certificate is accepted and agrees with the stored one,
+    in text and --json modes; a file whose stored certificate was tampered with exits 1."""
+    from typer.testing import CliRunner
+
+    from tools.cli import app
+
+    for extra in ([], ["--json"]):
+        r = CliRunner().invoke(app, ["certify", str(model), "--n-verify", "500", *extra])
+        assert r.exit_code == 0, r.output
+    policy, cert, meta = load_model(model)
+    cert["P"] = (2.0 * np.asarray(cert["P"])).tolist()  # not what the weights give
+    bad = save_model(tmp_path / "tampered.npz", policy, cert, meta)
+    for extra in ([], ["--json"]):
+        r = CliRunner().invoke(app, ["certify", str(bad), "--n-verify", "500", *extra])
+        assert r.exit_code == 1, r.output
+    out = json.loads(r.stdout) if r.stdout.strip().startswith("{") else None
+    assert out is not None and out["feasible"] and not out["matches_stored"]["agrees"] and not out["ok"]
+
+
 def test_train_end_to_end_small(tmp_path: Path) -> None:
     # Enough samples that the pre-trained network's linearisation stabilises the plant (with 300
     # per segment it does not: spectral radius 1.004, and no sector argument can certify it).
@@ -201,6 +221,8 @@ def test_train_end_to_end_small(tmp_path: Path) -> None:
     out = certify(res.model_path, n_verify=500)
     t_cert = time.perf_counter() - t0
     _check_certify(out, res)
+    assert out["feasible"] and out["ok"], out["reason"]
+    _check_certify_exit_codes(res.model_path, tmp_path)
     print(f"\ntrain {t_train:.1f} s ({res.seconds}), certify {t_cert:.1f} s; held-out rel. MSE "
           f"{res.heldout_rel_mse:.3e}; NN accepted {out['feasible']} ({out['reason'] or 'verified'}), "
           f"teacher accepted {out['teacher']['feasible']} log det P {out['teacher']['logdet_P']}")

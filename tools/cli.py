@@ -623,6 +623,14 @@ def certify(
     markdown: Annotated[Path | None, typer.Option(
         "--markdown", help="Also write the figures as a markdown page here (e.g. docs/certificate.md), headed by "
         "this command, the commit and the date, with each network's ADMM Frobenius curve as a PNG beside it.")] = None,
+    family: Annotated[str | None, typer.Option(
+        "--family", metavar="OFFSET_M,MASS_KG[,COM_M]",
+        help="Certify jointly over a family of plants: the support line moved ±OFFSET_M [m] along and across, "
+        "+MASS_KG [kg] at ±COM_M [m] (default 0.05) off the CoM; one Lyapunov function for every vertex. "
+        "Default: the family the file records, if any.")] = None,
+    store: Annotated[bool, typer.Option(
+        "--store", help="Write the re-derived certificate (and --family) into the model file, weights untouched; "
+        "refused unless it is accepted at the trained scales.")] = False,
     json_: JsonOpt = False,
 ) -> None:
     """Re-derive each network's Lyapunov/LMI certificate from its weights and stored plant alone.
@@ -644,11 +652,26 @@ def certify(
     paths = [model] if model is not None else sorted(SHIPPED_MODELS_DIR.glob("*.npz"))
     if not paths:
         _fail(f"no MODEL given and no shipped networks in {SHIPPED_MODELS_DIR}")
+    fam = None
+    if family is not None:
+        from trainer.certificate import CertificateError
+        from trainer.family import FamilySpec
+
+        parts = family.split(",")
+        try:
+            vals = [float(v) for v in parts]
+            if len(vals) not in (2, 3):
+                raise ValueError
+            fam = FamilySpec(vals[0], (0.0, vals[1]), vals[2] if len(vals) == 3 else 0.05)
+        except ValueError:
+            _fail(f"--family: {family!r} is not OFFSET_M,MASS_KG[,COM_M] (numbers, e.g. 0.03,1)")
+        except CertificateError as exc:
+            _fail(f"--family: {exc}")
     results = {}
     for p in paths:
         say = None if json_ else (lambda m, p=p: typer.echo(f"  {p.stem}: {m}", err=True))
         try:
-            results[str(p)] = do_certify(p, n_verify=n_verify, progress=say)
+            results[str(p)] = do_certify(p, n_verify=n_verify, progress=say, joint_family=fam, store=store)
         except (ModelError, TrainError) as exc:
             _fail(str(exc))
     if json_:
@@ -677,6 +700,21 @@ def _fmt_extent(ext: Any) -> str:
             f"R {e[6] * 1e3:.0f}/{e[7] * 1e3:.0f}/{e[8] * 1e3:.0f} mrad, w {e[9]:.2f}/{e[10]:.2f}/{e[11]:.2f} rad/s")
 
 
+def _family_line(fam: dict) -> str:
+    if fam.get("family"):
+        f = fam["family"]
+        return (f"certified: support line ±{f['support_line_offset_m'] * 100:.1f} cm, "
+                f"+{f['added_mass_kg'][1]:g} kg at {f['com_offset_m'] * 100:.0f} cm")
+    tried = fam.get("tried") or []
+    if not tried:
+        return fam.get("method", "not checked")
+    last = tried[-1]
+    worst = min(last["vertices"], key=lambda v: v["sigma_cert_per_s"] if v["sigma_cert_per_s"] is not None else -1e9)
+    f = last["family"]
+    return (f"none: even ±{f['support_line_offset_m'] * 100:.2g} cm / +{f['added_mass_kg'][1]:g} kg fails "
+            f"({worst['name']}: {worst['why']}); the nominal plant only")
+
+
 def _print_certificate(path: str, r: dict) -> None:
     """The text form of one ``trainer.pipeline.certify`` report."""
     t = r.get("teacher", {})
@@ -695,6 +733,7 @@ def _print_certificate(path: str, r: dict) -> None:
         f"  extent (teacher)  {_fmt_extent(t.get('extent'))} ({'accepted' if t.get('feasible') else t.get('reason')})",
         f"  volume ratio      {c.get('volume_ratio_nn_over_teacher')} (network / force-limited teacher)",
         f"  matches stored    {m.get('agrees')} (log det diff {m.get('logdet_Q1_diff')}, P diff {m.get('P_rel_diff')})",
+        f"  plant family      {_family_line(r.get('family') or {})}",
     ]
     typer.echo("\n".join(lines))
 

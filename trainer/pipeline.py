@@ -36,7 +36,7 @@ from trainer.admm import AdmmResult, admm_train
 from trainer.certificate import zoh
 from trainer.config import TrainConfig
 from trainer.dataset import load_dataset
-from trainer.family import FamilySpec, certified_family
+from trainer.family import FamilySpec, certified_family, family_plants, relative_to
 from trainer.network import TrainError, pretrain
 from trainer.plots import plot_frobenius
 from trainer.roa import (
@@ -132,16 +132,30 @@ def certificate_report(
     widen: bool = True,
     progress: Any = None,
     family: tuple[float, np.ndarray, np.ndarray] | None = None,
+    joint_family: FamilySpec | None = None,
 ) -> tuple[dict[str, Any], RoaCertificate, RoaCertificate]:
     """The network's certificate (``trainer.roa.certify_network`` at ``scales``, widened to the grid
     only if they admit none, and then said so), the force-limited linear teacher's by the same rule
     on the nominal plant (plants[0]; its LQR gain from the continuous A, B), and their comparison.
     family: (mass [kg], inertia (3, 3), r_feet (2, 3)) of the nominal model: then also the largest
     scaled ``trainer.family.FamilySpec`` whose every vertex the certificate's (P, Λ) certifies.
+    joint_family: certify over that family's vertices jointly (one common (P, Λ); needs ``family``);
+    if that is not accepted, the nominal certificate is solved and reported, and the report's
+    ``family`` says the joint one failed and why.
     Returns (JSON-ready report, network certificate, teacher certificate)."""
     t0 = time.perf_counter()
+    joint = None
+    if joint_family is not None:
+        if family is None:
+            raise TrainError("joint_family: the nominal model's mass, inertia and r_feet_world are needed")
+        vertices = relative_to(plants[0], family_plants(*family, roa.dt, joint_family))
+        joint = quiet(certify_network, policy_problem(policy, vertices, roa, SAFETY_BOX),
+                      None if scales is None else [tuple(s) for s in scales], widen, progress)
     prob = policy_problem(policy, plants, roa, SAFETY_BOX)
-    cert = quiet(certify_network, prob, None if scales is None else [tuple(s) for s in scales], widen, progress)
+    if joint is not None and joint.feasible:
+        cert = joint
+    else:
+        cert = quiet(certify_network, prob, None if scales is None else [tuple(s) for s in scales], widen, progress)
     K = teacher_gain(A, B)
     teacher = quiet(certify_linear, [plants[0]], K, np.asarray(policy.e_scale, dtype=float), SAFETY_BOX, roa)
     report: dict[str, Any] = _summary(cert)
@@ -159,7 +173,18 @@ def certificate_report(
     report["teacher"]["what"] = ("the teacher's LQR feedback, linear, kept inside the Table I box and the whole force "
                                  "set (f_z >= f_min, f_z <= f_max, friction pyramid) on the nominal plant")
     report["volume_ratio_nn_over_teacher"] = report["comparison"]["volume_ratio_nn_over_teacher"]
-    if family is not None and cert.feasible:
+    if joint is not None:
+        report["family"] = {
+            "family": joint_family.to_dict() if joint.feasible else None,
+            "requested": joint_family.to_dict(),
+            "method": "joint: one (P, Lambda) with the decay LMI and the force rows at every vertex "
+                      f"({len(joint.plants)} plants: {', '.join(joint.plants)})",
+            "joint_reason": joint.reason,
+            "tried": [],
+        }
+        if not joint.feasible:
+            report["family"]["method"] += "; not accepted, so the certificate above is the nominal plant's"
+    elif family is not None and cert.feasible:
         mass, inertia, r_feet = family
         fam = certified_family(cert, prob, plants[0], mass, inertia, r_feet, roa.dt, FamilySpec())
         report["family"] = fam
@@ -404,7 +429,8 @@ def _stored_scales(path: Path, spec: dict) -> list[tuple[float, float]] | None:
     return [(float(a), float(b)) for a, b in scales]
 
 
-def certify(model_path: str | Path, n_verify: int = 4000, progress: Any = None) -> dict[str, Any]:
+def certify(model_path: str | Path, n_verify: int = 4000, progress: Any = None,
+            joint_family: FamilySpec | None = None, store: bool = False) -> dict[str, Any]:
     """Re-derive the certificate of a model file from its weights and stored nominal model alone.
 
     Uses the file's W1..W3, e_scale, du_scale and ``meta.nominal_model`` (A, B, dt, A_d, B_d, u_d;
@@ -412,6 +438,9 @@ def certify(model_path: str | Path, n_verify: int = 4000, progress: Any = None) 
     (``meta.certify.vbar_scales``; none recorded: a grid search) and its certificate rule
     (``meta.certify.roa``; default ``RoaConfig``). The stored certificate is only compared with,
     never used. A search that had to widen beyond the recorded scales says so (``search.widened``).
+    The certificate is joint over the family the file records (``meta.certify.family``), or over
+    ``joint_family`` when given. store: write the re-derived certificate (and the family asked for)
+    into the file, weights untouched, when it is accepted at the recorded scales.
     Returns a JSON-ready dict: the report of ``certificate_report`` plus ``matches_stored``
     {agrees, feasible, logdet_Q1_diff, P_rel_diff} and ``ok`` (feasible, not widened, and agrees
     with the stored one). Raises ModelError (bad file) or TrainError (unusable metadata).
@@ -449,8 +478,13 @@ def certify(model_path: str | Path, n_verify: int = 4000, progress: Any = None) 
     if all(k in nom for k in ("mass", "inertia", "r_feet_world")):
         fam = (float(nom["mass"]), _meta_array(path, nom, "inertia", (3, 3)), _meta_array(path, nom, "r_feet_world",
                                                                                           (2, 3)))
+    if joint_family is None and isinstance(spec.get("family"), dict):
+        try:
+            joint_family = FamilySpec.from_dict(spec["family"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise TrainError(f"model {str(path)!r}: meta.certify.family is not usable ({exc})") from None
     report, cert, _ = certificate_report(policy, plants, A, B, roa, scales, widen=True, progress=progress,
-                                         family=fam)
+                                         family=fam, joint_family=joint_family)
     s_ld = stored.get("logdet_Q1")
     r_ld = report["logdet_Q1"]
     P_diff = None
@@ -469,6 +503,19 @@ def certify(model_path: str | Path, n_verify: int = 4000, progress: Any = None) 
         "P_rel_diff": P_diff,
         "tolerance": "|log det Q1 diff| <= 1e-3 and ||P_stored - P|| / ||P|| <= 1e-3",
     }
+    if store:
+        if not (report["feasible"] and not report["search"].get("widened")):
+            raise TrainError(f"model {str(path)!r}: --store refused, the re-derived certificate is not accepted at "
+                             f"the recorded scales ({report['reason'] or 'the search widened'})")
+        new_cert = {**cert.to_dict(), "teacher": report["teacher"], "comparison": report["comparison"]}
+        new_meta = {**meta, "certified_family": report["family"]["family"],
+                    "certify": {**spec, "family": None if joint_family is None else joint_family.to_dict()}}
+        save_model(path, policy, _jsonable(new_cert), _jsonable(new_meta))
+        report["stored"] = True
+        report["matches_stored"] = {"agrees": True, "stored_feasible": True, "logdet_Q1_diff": 0.0,
+                                    "P_rel_diff": 0.0, "tolerance": "written by this call"}
+        report["family_matches_stored"] = True
+        agrees = True
     report["ok"] = bool(report["feasible"] and agrees and not report["search"].get("widened"))
     report["model"] = str(path)
     report["pair"] = meta.get("pair")

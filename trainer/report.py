@@ -51,6 +51,19 @@ def certificate_markdown(results: dict[str, dict], out_dir: Path) -> str:
         lines.append(f"| {r.get('pair')} network | " + " | ".join(_ext(r.get("extent"))) + " |")
         t = r.get("teacher", {})
         lines.append(f"| {r.get('pair')} teacher | " + " | ".join(_ext(t.get("extent"))) + " |")
+    lines += ["", "## Plants beyond the nominal one", "",
+              "Does each certificate's own (P, Λ) also certify the plants the gait meets (`trainer.family`: the "
+              "support line moved ±10 cm along and across, +2 kg at 5 cm off the CoM ahead, behind, left, right; "
+              "then the same family halved, up to three times)? Certified decay rate at each vertex [1/s]:", ""]
+    for r in results.values():
+        fam = r.get("family") or {}
+        if fam.get("family"):
+            lines.append(f"* {r.get('pair')}: certified over {fam['family']}.")
+        for t in fam.get("tried", []):
+            f = t["family"]
+            cells = ", ".join(f"{v['name']} {_g(v['sigma_cert_per_s'])}" for v in t["vertices"][1:])
+            lines.append(f"* {r.get('pair')}, ±{f['support_line_offset_m'] * 100:.3g} cm / +{f['added_mass_kg'][1]:g} "
+                         f"kg: {'all pass' if t['all_pass'] else 'fails'} ({cells})")
     lines += ["", "## ADMM: the Frobenius term per macro-iteration (the paper's Fig. 3)", ""]
     for path, r in results.items():
         _, _, meta = load_model(path)
