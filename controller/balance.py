@@ -62,7 +62,16 @@ import numpy as np
 from controller.force_qp import ForceQP, ForceQPConfig, QPResult
 from controller.robot_model import ModelState, RobotModel, stance_torques
 from controller.schedule import PhasePlan
-from controller.selector import CertifiedRegion, NominalPlant, network_may_act, outside_box, plant_mismatch
+from controller.selector import (
+    CertifiedFamily,
+    CertifiedRegion,
+    LyapunovWatch,
+    NominalPlant,
+    WatchConfig,
+    network_may_act,
+    outside_box,
+    plant_mismatch,
+)
 from controller.so3 import hat, yaw_rot
 from controller.stand import JointCommand
 from controller.vbl import (
@@ -197,6 +206,7 @@ class BalanceMemory:
     selector_pair: str | None = None  # the two-leg phase the selector's latch belongs to
     selector_why: str = ""  # why the teacher took over from the network in it ("" : it did not)
     selector_left: bool = False  # the error left the box under the teacher in it (four legs asked)
+    selector_watch: LyapunovWatch | None = None  # the phase's Lyapunov watch (a certified region only)
 
 
 @dataclass(frozen=True)
@@ -211,6 +221,7 @@ class BodyEstimate:
     I_com_world: np.ndarray
     R_world_base: np.ndarray
     w_base: np.ndarray
+    com_offset_yaw_m: tuple[float, float] | None = None  # the payload estimate's CoM offset [m, yaw frame]
 
 
 @dataclass(frozen=True)
@@ -332,6 +343,8 @@ class BalanceController:
         networks: dict[str, DuPolicy] | None = None,
         regions: dict[str, CertifiedRegion | None] | None = None,
         plants: dict[str, NominalPlant] | None = None,
+        families: dict[str, CertifiedFamily | None] | None = None,
+        watch: WatchConfig | None = None,
     ) -> None:
         self.cfg = cfg
         # Per-tick constants of the stance-leg command: the model's joint damping and dry friction
@@ -344,6 +357,8 @@ class BalanceController:
         self.networks = dict(networks or {})
         self.regions = dict(regions or {})  # per pair: the network's certified region (None: box only)
         self.plants = dict(plants or {})  # per pair: the network's nominal plant (absent: not checked)
+        self.families = dict(families or {})  # per pair: its certified family (absent: the nominal tolerance)
+        self.watch_cfg = watch or WatchConfig()  # the Lyapunov watch of a network with a certified region
         self.mem = BalanceMemory()
         self._JiRt = np.eye(3)
         self._Q_R = {
@@ -486,7 +501,8 @@ class BalanceController:
                 if plan.pair is not None and n_support == 2 and not ramp.any():
                     net = self.networks.get(plan.pair)  # else four feet, a ramp, or no network: the teacher
                     if net is not None:
-                        selector = self._select(plan.pair, e, p_contact[support], ref.R_world_base, body.mass_kg)
+                        selector = self._select(plan.pair, e, p_contact[support], ref.R_world_base, body.mass_kg,
+                                                body.com_offset_yaw_m)
                         if mem.selector_why:
                             net = None  # the teacher, for the rest of this two-leg phase
                 # B is built below if the QP runs (a network's tick does not need it), with the
@@ -566,23 +582,25 @@ class BalanceController:
         return jc, out
 
     def _select(self, pair: str, e: np.ndarray, p_support: np.ndarray, R_heading: np.ndarray,
-                mass_kg: float) -> str:
+                mass_kg: float, com_offset: tuple[float, float] | None = None) -> str:
         """The selector's safety rule (:mod:`controller.selector`) for a network tick: latches the
         teacher for the rest of this two-leg phase when e leaves the box or the certified region,
-        or, at the phase's first tick, when its plant is not the network's (support feet
-        p_support (2, 3) world, R_heading world ← heading, mass_kg the estimated mass).
+        or V grows beyond its certificate (the phase's Lyapunov watch), or, at the phase's first
+        tick, when its plant is not the network's (support feet p_support (2, 3) world, R_heading
+        world ← heading, mass_kg the estimated mass, com_offset its CoM offset [m, yaw frame]).
         Returns the decision made now ("" if none)."""
         mem = self.mem
         if mem.selector_pair != pair:
             self._reset_selector(pair)
             why = plant_mismatch(self.plants.get(pair), p_support, R_heading, mass_kg,
-                                 self.cfg.max_stance_change_m, self.cfg.max_mass_change)
+                                 self.cfg.max_stance_change_m, self.cfg.max_mass_change,
+                                 self.families.get(pair), None if com_offset is None else np.asarray(com_offset))
             if why:
                 mem.selector_why = why
                 return f"teacher for this two-leg phase: {why}"
         if mem.selector_why:
             return ""
-        why = network_may_act(e, self.regions.get(pair))
+        why = network_may_act(e, self.regions.get(pair), watch=mem.selector_watch)
         mem.selector_why = why
         return f"teacher for the rest of this two-leg phase: {why}" if why else ""
 
@@ -590,6 +608,8 @@ class BalanceController:
         """A new two-leg phase on ``pair`` (None: not on two legs): the network may act again."""
         mem = self.mem
         mem.selector_pair, mem.selector_why, mem.selector_left = pair, "", False
+        region = self.regions.get(pair) if pair is not None else None
+        mem.selector_watch = LyapunovWatch(region, self.watch_cfg) if region is not None else None
 
     def shift_height_reference(self, dz: float) -> None:
         """Move the held CoM height reference by dz [m]: the estimate was corrected by dz (the

@@ -63,7 +63,7 @@ from controller.payload import (
 )
 from controller.robot_model import ModelState, RobotModel
 from controller.schedule import Mode, Phase, ScheduleConfig, ScheduleEvents, ScheduleState
-from controller.selector import CertifiedRegion, NominalPlant
+from controller.selector import CertifiedFamily, CertifiedRegion, NominalPlant, SelectorError
 from controller.so3 import rot_to_quat
 from estimator.config import EstimatorConfig
 from estimator.kf import Estimate, LegKalmanEstimator
@@ -172,9 +172,10 @@ class ControllerMemory:
 
 def _load_networks(
     cfg: ControllerConfig,
-) -> tuple[dict[str, DuPolicy], dict[str, CertifiedRegion | None], dict[str, NominalPlant]]:
-    """The network of each pair, its certified region (None: its certificate certifies nothing)
-    and its nominal plant (the selector's domain checks)."""
+) -> tuple[dict[str, DuPolicy], dict[str, CertifiedRegion | None], dict[str, NominalPlant],
+           dict[str, CertifiedFamily | None]]:
+    """The network of each pair, its certified region (None: its certificate certifies nothing),
+    its nominal plant and its certified family (None: none stored; the selector's domain checks)."""
     if not cfg.nn_models:
         raise ControllerError(
             "policy: 'nn' needs a trained network per pair (nn_models is empty; "
@@ -185,6 +186,7 @@ def _load_networks(
     nets: dict[str, DuPolicy] = {}
     regions: dict[str, CertifiedRegion | None] = {}
     plants: dict[str, NominalPlant] = {}
+    families: dict[str, CertifiedFamily | None] = {}
     for pair, path in cfg.nn_models:
         try:
             policy, cert, meta = load_model(path)
@@ -193,29 +195,47 @@ def _load_networks(
         if meta.get("pair") not in (None, pair):
             raise ControllerError(f"nn_models[{pair}]: {path} is a network for {meta.get('pair')!r}")
         nets[pair] = policy
-        regions[pair] = CertifiedRegion.from_certificate(cert, policy.e_scale)
+        try:
+            regions[pair] = CertifiedRegion.from_certificate(cert, policy.e_scale)
+            families[pair] = CertifiedFamily.from_meta(meta)
+        except SelectorError as exc:
+            raise ControllerError(f"nn_models[{pair}]: {path}: {exc}") from None
         plants[pair] = NominalPlant.from_meta(meta)
     missing = [p for p in PAIRS if p not in nets]
     if missing:
         raise ControllerError(f"nn_models: no network for {', '.join(missing)}; allowed: one per pair")
-    return nets, regions, plants
+    return nets, regions, plants, families
 
 
-def _selector_checks(region: CertifiedRegion | None, plant: NominalPlant | None) -> str:
-    """What the selector checks for a network, in words (its "loaded" log entry)."""
+def _selector_checks(region: CertifiedRegion | None, plant: NominalPlant | None,
+                     family: CertifiedFamily | None = None) -> str:
+    """What the selector checks for a network, in words (its "loaded" log entry): which rule
+    its plant check follows (the certified family, or the nominal tolerance)."""
     checks = ["the Table I box"]
     notes = []
     if region is not None:
+        sigma = region.sigma_per_s
         checks.append("its certified region")
+        checks.append("its Lyapunov decrease (V may not grow beyond its certificate"
+                      + (f", σ = {sigma:g} 1/s)" if sigma is not None else "; no σ stored: V may not grow)"))
     else:
-        notes.append("no certified region (its stored certificate certifies none)")
-    for what, have in (("support line", plant is not None and plant.line is not None),
-                       ("mass", plant is not None and plant.mass_kg is not None)):
+        notes.append("no certified region (its stored certificate certifies none): neither the region "
+                     "nor the Lyapunov decrease is checked")
+    have_line = plant is not None and plant.line is not None
+    have_mass = plant is not None and plant.mass_kg is not None
+    if family is not None:
+        lo, hi = family.added_mass_kg
+        rule = (f"plant rule: the certified family (support line within {family.support_line_offset_m * 1e3:.0f} mm "
+                f"of nominal, mass nominal + {lo:g}..{hi:g} kg, payload CoM offset up to "
+                f"{family.com_offset_m * 1e3:.0f} mm per axis, checked on the payload estimate's CoM offset)")
+    else:
+        rule = "plant rule: the nominal tolerance (no certified family stored)"
+    for what, have in (("support line", have_line), ("mass", have_mass)):
         if have:
             checks.append(f"its nominal {what}")
         else:
             notes.append(f"no nominal {what} stored (not checked)")
-    return "checks " + ", ".join(checks) + ("; " + "; ".join(notes) if notes else "")
+    return "checks " + ", ".join(checks) + "; " + rule + ("; " + "; ".join(notes) if notes else "")
 
 
 class Controller:
@@ -230,10 +250,15 @@ class Controller:
         self.teacher: BalanceController | None = None
         self.collector = Collector(cfg.collect, cfg.balance) if cfg.collect is not None else None
         if cfg.policy in ("vbl", "nn"):
-            networks, regions, plants = _load_networks(cfg) if cfg.policy == "nn" else (None, None, None)
-            # What the selector's safety rule checks for each network (logged on the first tick).
+            networks, regions, plants, families = (
+                _load_networks(cfg) if cfg.policy == "nn" else (None, None, None, None)
+            )
+            # What the selector's safety rule checks for each network (logged on the first tick), with
+            # its certified region (the report measures the network's ticks inside it from this record).
             self.selector_log = [
-                {"t": 0.0, "pair": pair, "event": "loaded", "why": _selector_checks(region, (plants or {}).get(pair))}
+                {"t": 0.0, "pair": pair, "event": "loaded",
+                 "why": _selector_checks(region, (plants or {}).get(pair), (families or {}).get(pair)),
+                 "region": None if region is None else region.to_log()}
                 for pair, region in (regions or {}).items()
             ]
             self._selector_pending = list(self.selector_log)
@@ -242,7 +267,7 @@ class Controller:
             rolling = cfg.gait is not None and cfg.gait.rolling_odometry
             kin = gaitseq.RollingFeet(cfg.gait.foot_radius_m) if rolling else None  # type: ignore[union-attr]
             self.estimator = LegKalmanEstimator(cfg.estimator, kinematics=kin)
-            self.teacher = BalanceController(cfg.balance, self.robot, networks, regions, plants)
+            self.teacher = BalanceController(cfg.balance, self.robot, networks, regions, plants, families)
             self.mem.payload = PayloadEstimate(mass_kg=self.robot.mass_kg)
 
     @property
@@ -565,6 +590,7 @@ class Controller:
             I_com_world=ms.I_com_world,
             R_world_base=est.R_world_base,
             w_base=est.w_base,
+            com_offset_yaw_m=mem.payload.offset_yaw_m,
         )
         held = None
         if self.collector is not None:  # collect mode: the segment's target and held model

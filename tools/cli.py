@@ -318,6 +318,11 @@ def run(
             "throughout), stand (joint PD to the home pose).",
         ),
     ] = "nn",
+    models: Annotated[
+        Path | None,
+        typer.Option("--models", help="Folder with lfrh.npz and rflh.npz for --policy nn (the controller's "
+                     "--models); default: the shipped ones."),
+    ] = None,
     clock: ClockOpt = "lockstep",
     transport: TransportOpt = "zenoh",
     duration: DurationOpt = None,
@@ -344,6 +349,10 @@ def run(
     if lockstep_timeout is not None and lockstep_timeout <= 0:
         _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
     _check_io_priority(io_priority)
+    if models is not None and policy != "nn":
+        _fail(f"--models: {str(models)!r} is not allowed with --policy {policy}; allowed: with --policy nn")
+    if models is not None and not models.is_dir():
+        _fail(f"--models: {str(models)!r} is not a folder; allowed: a folder with lfrh.npz and rflh.npz")
     sc = _load_scenario(scenario, set_, seed)
     from tools.run import RunOptions, launch
 
@@ -357,6 +366,7 @@ def run(
             out_dir=out,
             lockstep_timeout_s=lockstep_timeout,
             io_priority=io_priority,
+            extra_controller_args=() if models is None else ("--models", str(models.resolve())),
         ),
         echo=None if json_ else typer.echo,
     )

@@ -121,3 +121,50 @@ def placement_errors(touchdowns: list[dict], t_truth: np.ndarray, feet_truth: np
         p = feet_truth[i, int(td["leg"])]
         errs.append(float(np.linalg.norm(p[:2] - np.asarray(td["target"], dtype=float)[:2])))
     return np.asarray(errs)
+
+
+def two_leg_phases(modes: Intervals) -> list[tuple[str, float, float]]:
+    """(pair, t_start, t_end) of each two-leg phase (a run of one TWO_LEG mode; a phase still
+    open when the log ends ends there)."""
+    return [(lab[len(TWO_LEG_PREFIX):], a, b) for lab, a, b in modes.items if lab.startswith(TWO_LEG_PREFIX)]
+
+
+def network_phase_stats(phases: list[tuple[str, float, float]], t: np.ndarray, source: list[str],
+                        eligible: np.ndarray) -> dict[str, float | int | None]:
+    """Who balanced the two-leg phases, from the controller's per-tick log.
+
+    t (N,) [s], source (N,) ("nn" | "qp" | "previous") of each force-controlled tick; eligible
+    (N,): a tick on which a network may act at all (two support feet, no foot ramping). A phase
+    counts in ``network_phases`` when the network acted on its last eligible tick: it ran the
+    phase to its end (the selector's latch keeps the teacher once it took over). The share is
+    network ticks over all ticks of the two-leg phases."""
+    nn = np.array([s == "nn" for s in source], dtype=bool)
+    ran, n_two, n_nn = 0, 0, 0
+    for _, a, b in phases:
+        m = (t >= a) & (t < b)
+        n_two += int(m.sum())
+        n_nn += int((m & nn).sum())
+        el = np.flatnonzero(m & eligible)
+        if el.size and nn[el[-1]]:
+            ran += 1
+    return {"two_leg_phases": len(phases), "network_phases": ran,
+            "network_tick_share_two_leg": (n_nn / n_two) if n_two else None}
+
+
+def region_levels(e: np.ndarray, P: np.ndarray, e_scale: np.ndarray) -> np.ndarray:
+    """xᵀPx at x = e / e_scale for each row of e (N, 12) (≤ 1: inside the certified region)."""
+    x = np.asarray(e, dtype=float) / np.asarray(e_scale, dtype=float)
+    return np.einsum("ij,jk,ik->i", x, np.asarray(P, dtype=float), x)
+
+
+def step_target_errors(phases: list[tuple[str, float, float]], t_truth: np.ndarray, com_truth: np.ndarray,
+                       targets: list[np.ndarray | None]) -> np.ndarray:
+    """Horizontal distance [m] of the true CoM at the end of each two-leg phase from that phase's
+    step target (xy; None: the phase has none and is left out)."""
+    out = []
+    for (_, _, b), tgt in zip(phases, targets, strict=True):
+        if tgt is None:
+            continue
+        i = align(t_truth, np.array([b - 1e-6]))[0]  # the phase's last tick, not the next mode's first
+        out.append(float(np.linalg.norm(com_truth[i, :2] - np.asarray(tgt, dtype=float)[:2])))
+    return np.asarray(out)

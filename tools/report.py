@@ -179,7 +179,7 @@ def controller_metrics(run_dir: Path, tr: dict[str, np.ndarray], plots: bool = T
     """Metrics against the reference the controller logged, measured on ground truth."""
     from tools import metrics as M
 
-    topics = ["/reference", "/mode", "/estimate", "/gait/touchdown"]
+    topics = ["/reference", "/mode", "/estimate", "/gait/touchdown", "/gait/step", "/du", "/e", "/selector"]
     logs = read_topics(run_dir / "run.mcap", topics)
     out: dict[str, Any] = {}
     modes_msgs = logs["/mode"]
@@ -214,6 +214,7 @@ def controller_metrics(run_dir: Path, tr: dict[str, np.ndarray], plots: bool = T
             out["support_slip_max_m"], _ = M.support_slip_max(tr["t"], tr["feet_pos"], t_ref, support)
         i0 = M.align(tr["t"], t_ref[:1])[0]
         out["distance_m"] = float(tr["com_pos"][-1, 0] - tr["com_pos"][i0, 0])
+        out.update(network_metrics(logs, modes, tr, t_ref))
         if plots:
             from tools.plots import plot_com_error
 
@@ -236,6 +237,66 @@ def controller_metrics(run_dir: Path, tr: dict[str, np.ndarray], plots: bool = T
         fh = read_topics(run_dir / "truth.mcap", ["/terrain/footholds"])["/terrain/footholds"]
         footholds = fh[-1][1]["footholds"] if fh else []
         plot_trajectories_3d(run_dir / "trajectories_3d.png", tr["com_pos"], tr["feet_pos"], footholds)
+    return out
+
+
+def network_metrics(logs: dict[str, list], modes: Any, tr: dict[str, np.ndarray], t_ref: np.ndarray) -> dict[str, Any]:
+    """Who balanced the two-leg phases, how much of the network's time its error was inside its
+    certified region, and the true CoM's distance from the planner's step target at each phase's end.
+
+    ``two_leg_phases``, ``network_phases`` (phases the network ran to their end) and
+    ``network_tick_share_two_leg``: :func:`tools.metrics.network_phase_stats` on the per-tick
+    ``/du`` source and ``/reference`` stance. ``network_ticks_in_region_share``: network ticks whose
+    logged error e (the controller's, the one the selector judged) is inside the region of the
+    /selector "loaded" record of their pair, over the network ticks of pairs that have one (None
+    when none has: no certified region); ``network_ticks_in_region_by_pair`` the same per pair.
+    ``com_error_to_step_target_{mean,max}_m``: ground truth (truth.mcap) at the last tick of each
+    two-leg phase against the step's CoM target (the gait's /gait/step ``com_target``; on the balance
+    schedule the set-point of the phase's first tick: the support-line point the plan chose, on the
+    feet as they stood at lift-off), horizontal [m]; ``..._phases`` how many phases it covers.
+    """
+    from tools import metrics as M
+
+    ref, du, e_msgs = logs["/reference"], logs["/du"], logs["/e"]
+    out: dict[str, Any] = {}
+    phases = M.two_leg_phases(modes)
+    if len(du) != len(ref) or len(e_msgs) != len(ref):
+        raise LogError(f"run.mcap: /du ({len(du)}), /e ({len(e_msgs)}) and /reference ({len(ref)}) "
+                       "records do not pair up (one each per force-controlled tick expected)")
+    source = [m["source"] for _, m in du]
+    support = np.array([m["support"] for _, m in ref], dtype=bool)
+    load = np.array([m.get("load", [0.0] * 4) for _, m in ref], dtype=float)
+    eligible = (support.sum(axis=1) == 2) & ~np.any((~support) & (load > 0.0), axis=1)
+    out.update(M.network_phase_stats(phases, t_ref, source, eligible))
+    regions = {m.get("pair"): m.get("region") for _, m in logs["/selector"] if m.get("event") == "loaded"}
+    nn = np.array([s == "nn" for s in source], dtype=bool)
+    pairs = np.array([m.get("pair", "") for _, m in ref])
+    e = np.array([m["e"] for _, m in e_msgs], dtype=float)
+    by_pair: dict[str, float | None] = {}
+    n_in = n_all = 0
+    for pair, region in sorted((k, v) for k, v in regions.items() if k):
+        sel = nn & (pairs == pair)
+        if region is None or not sel.any():
+            by_pair[pair] = None
+            continue
+        inside = M.region_levels(e[sel], np.asarray(region["P"]), np.asarray(region["e_scale"])) <= 1.0
+        by_pair[pair] = float(inside.mean())
+        n_in, n_all = n_in + int(inside.sum()), n_all + int(sel.sum())
+    out["network_ticks_in_region_share"] = n_in / n_all if n_all else None
+    out["network_ticks_in_region_by_pair"] = by_pair
+    steps = [m for _, m in logs["/gait/step"]]
+    targets: list[np.ndarray | None] = []
+    for _, a, b in phases:
+        if steps:
+            cands = [m for m in steps if float(m["t"]) <= a + 1e-6]  # the step being taken: the last planned
+            targets.append(np.asarray(cands[-1]["com_target"], dtype=float) if cands else None)
+        else:
+            first = np.flatnonzero((t_ref >= a) & (t_ref < b))
+            targets.append(np.asarray(ref[int(first[0])][1]["p_com_d"][:2], dtype=float) if first.size else None)
+    err = M.step_target_errors(phases, tr["t"], tr["com_pos"], targets)
+    out["com_error_to_step_target_mean_m"] = float(np.mean(err)) if err.size else None
+    out["com_error_to_step_target_max_m"] = float(np.max(err)) if err.size else None
+    out["com_error_to_step_target_phases"] = int(err.size)
     return out
 
 
@@ -283,6 +344,12 @@ _SUMMARY_KEYS = (
     "cycles",
     "distance_m",
     "two_leg_hold_s",
+    "two_leg_phases",
+    "network_phases",
+    "network_tick_share_two_leg",
+    "network_ticks_in_region_share",
+    "com_error_to_step_target_mean_m",
+    "com_error_to_step_target_max_m",
     "com_rmse_hold_m",
     "com_max_hold_m",
     "estimator_pos_drift_max_m",
