@@ -34,9 +34,10 @@ payload estimate changes; with the gait also ``/gait/step`` (each planned step),
 (why a step waits), ``/gait/touchdown`` (``{"t", "leg", "target": [x, y, z], "step",
 "foothold_id", "foot_est"}`` per landed foot, the target the foothold's top centre) and
 ``/gait/correction`` (the base height correction); with ``nn`` also ``/selector`` (the selector's
-decisions, :mod:`controller.selector`: each network's checks when loaded, the teacher taking over
-from a network whose error left the Table I box or its certified region, four legs asked when
-the error left the box under the teacher).
+decisions, :mod:`controller.selector`: each network's checks when loaded, with its certified region
+(``region``: P, e_scale, σ; None if it has none) and the plant rule in force, the teacher taking over
+from a network whose error left the Table I box or its certified region or whose V grew beyond its
+certificate, four legs asked when the error left the box under the teacher).
 """
 
 from __future__ import annotations
