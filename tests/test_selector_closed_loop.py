@@ -67,6 +67,7 @@ def _check_zeroed_network(out: Path, rep: dict) -> None:
         assert t[nn].max() < m["t"] and not (nn & (t >= m["t"])).any()
     assert 0.0 < rep["network_tick_share_two_leg"] < 1.0
     assert rep["network_ticks_in_region_share"] == 1.0  # it left before its error left the region
+    assert rep["network_ticks_in_region_share_truth"] >= 0.99  # and so did the true error
 
 
 def test_zeroed_last_layer_gives_way_to_the_teacher_short(tmp_path: Path) -> None:
@@ -113,12 +114,13 @@ def _check_shipped(out: Path, rep: dict) -> None:
         # The certified networks: they balance (almost) every two-leg tick, inside their region.
         assert rep["network_tick_share_two_leg"] >= 0.95, teacher
         assert rep["network_ticks_in_region_share"] >= 0.999
+        assert rep["network_ticks_in_region_share_truth"] >= 0.999
         assert rep["network_phases"] == rep["two_leg_phases"], teacher
     else:
         # No region: the box alone. On the nominal plant the error stays deep inside the box, so the
         # network acts on every two-leg tick and there is no region to be inside of.
         assert teacher == []
-        assert rep["network_ticks_in_region_share"] is None
+        assert rep["network_ticks_in_region_share"] is None and rep["network_ticks_in_region_share_truth"] is None
         assert rep["network_tick_share_two_leg"] == 1.0
         assert rep["network_phases"] == rep["two_leg_phases"]
 
@@ -163,3 +165,22 @@ def test_step_target_error_is_the_true_com_at_the_phase_end() -> None:
     assert err.tolist() == pytest.approx([0.05])  # at t = 2 (the last tick before 3), not the next phase's
     lv = M.region_levels(np.array([[0.3] + [0.0] * 11]), np.eye(12), np.full(12, 0.3))
     assert lv.tolist() == pytest.approx([1.0])
+
+
+def test_truth_errors_are_the_controllers_error_state_on_ground_truth() -> None:
+    from controller.so3 import exp_so3, rot_to_quat
+    from controller.vbl import Reference, RigidBodyState, error_state
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 0.02, 0.002)
+    v = rng.normal(size=3) * 0.1
+    com = rng.normal(size=3) + t[:, None] * v  # constant velocity: central differences are exact
+    R = exp_so3(rng.normal(size=3) * 0.2)
+    R_d = exp_so3(rng.normal(size=3) * 0.2)
+    w = rng.normal(size=3)
+    p_d, v_d = rng.normal(size=3), rng.normal(size=3) * 0.1
+    quat = np.tile(rot_to_quat(R), (len(t), 1))
+    got = M.truth_errors(t, com, quat, np.tile(w, (len(t), 1)), t[4:5], p_d[None], v_d[None],
+                         rot_to_quat(R_d)[None])
+    want = error_state(RigidBodyState(com[4], v, R, w), Reference(p_d, v_d, R_d, np.zeros(3)))
+    assert got[0] == pytest.approx(want, abs=1e-9)

@@ -168,3 +168,21 @@ def step_target_errors(phases: list[tuple[str, float, float]], t_truth: np.ndarr
         i = align(t_truth, np.array([b - 1e-6]))[0]  # the phase's last tick, not the next mode's first
         out.append(float(np.linalg.norm(com_truth[i, :2] - np.asarray(tgt, dtype=float)[:2])))
     return np.asarray(out)
+
+
+def truth_errors(t_truth: np.ndarray, com: np.ndarray, quat_wxyz: np.ndarray, w_body: np.ndarray,
+                 t_ref: np.ndarray, p_d: np.ndarray, v_d: np.ndarray, quat_d: np.ndarray) -> np.ndarray:
+    """The error e (N, 12) = [p, v, R, ω] of the controller's reference, on ground truth: the true
+    whole-robot CoM (its velocity by central differences), base orientation (the rotation error the
+    controller uses, :func:`controller.so3.rot_error`) and body rate, at each reference sample."""
+    from controller.so3 import quat_to_rot, rot_error
+
+    i = align(t_truth, t_ref)
+    vcom = np.gradient(com, t_truth, axis=0) if len(t_truth) > 1 else np.zeros_like(com)
+    e = np.empty((len(t_ref), 12))
+    e[:, 0:3] = com[i] - p_d
+    e[:, 3:6] = vcom[i] - v_d
+    for k, (qi, qd) in enumerate(zip(quat_wxyz[i], quat_d, strict=True)):
+        e[k, 6:9] = rot_error(quat_to_rot(qi), quat_to_rot(qd))
+    e[:, 9:12] = w_body[i]
+    return e

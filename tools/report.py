@@ -249,7 +249,9 @@ def network_metrics(logs: dict[str, list], modes: Any, tr: dict[str, np.ndarray]
     ``/du`` source and ``/reference`` stance. ``network_ticks_in_region_share``: network ticks whose
     logged error e (the controller's, the one the selector judged) is inside the region of the
     /selector "loaded" record of their pair, over the network ticks of pairs that have one (None
-    when none has: no certified region); ``network_ticks_in_region_by_pair`` the same per pair.
+    when none has: no certified region); ``network_ticks_in_region_by_pair`` the same per pair;
+    ``network_ticks_in_region_share_truth`` the same with the error on ground truth
+    (:func:`tools.metrics.truth_errors`), where the estimate's error would hide a tick outside.
     ``com_error_to_step_target_{mean,max}_m``: ground truth (truth.mcap) at the last tick of each
     two-leg phase against the step's CoM target (the gait's /gait/step ``com_target``; on the balance
     schedule the set-point of the phase's first tick: the support-line point the plan chose, on the
@@ -273,16 +275,24 @@ def network_metrics(logs: dict[str, list], modes: Any, tr: dict[str, np.ndarray]
     pairs = np.array([m.get("pair", "") for _, m in ref])
     e = np.array([m["e"] for _, m in e_msgs], dtype=float)
     by_pair: dict[str, float | None] = {}
-    n_in = n_all = 0
+    n_in = n_in_true = n_all = 0
     for pair, region in sorted((k, v) for k, v in regions.items() if k):
         sel = nn & (pairs == pair)
         if region is None or not sel.any():
             by_pair[pair] = None
             continue
-        inside = M.region_levels(e[sel], np.asarray(region["P"]), np.asarray(region["e_scale"])) <= 1.0
+        P, scale = np.asarray(region["P"], dtype=float), np.asarray(region["e_scale"], dtype=float)
+        inside = M.region_levels(e[sel], P, scale) <= 1.0
+        rs = [m for (_, m), keep in zip(ref, sel, strict=True) if keep]
+        e_true = M.truth_errors(tr["t"], tr["com_pos"], tr["base_quat"], tr["base_angvel"], t_ref[sel],
+                                np.array([m["p_com_d"] for m in rs], dtype=float),
+                                np.array([m["v_com_d"] for m in rs], dtype=float),
+                                np.array([m["quat_d"] for m in rs], dtype=float))
         by_pair[pair] = float(inside.mean())
         n_in, n_all = n_in + int(inside.sum()), n_all + int(sel.sum())
+        n_in_true += int((M.region_levels(e_true, P, scale) <= 1.0).sum())
     out["network_ticks_in_region_share"] = n_in / n_all if n_all else None
+    out["network_ticks_in_region_share_truth"] = n_in_true / n_all if n_all else None
     out["network_ticks_in_region_by_pair"] = by_pair
     steps = [m for _, m in logs["/gait/step"]]
     targets: list[np.ndarray | None] = []
@@ -348,6 +358,7 @@ _SUMMARY_KEYS = (
     "network_phases",
     "network_tick_share_two_leg",
     "network_ticks_in_region_share",
+    "network_ticks_in_region_share_truth",
     "com_error_to_step_target_mean_m",
     "com_error_to_step_target_max_m",
     "com_rmse_hold_m",
