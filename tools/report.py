@@ -259,13 +259,19 @@ def network_metrics(logs: dict[str, list], modes: Any, tr: dict[str, np.ndarray]
     """
     from tools import metrics as M
 
-    ref, du, e_msgs = logs["/reference"], logs["/du"], logs["/e"]
     out: dict[str, Any] = {}
     phases = M.two_leg_phases(modes)
-    if len(du) != len(ref) or len(e_msgs) != len(ref):
-        raise LogError(f"run.mcap: /du ({len(du)}), /e ({len(e_msgs)}) and /reference ({len(ref)}) "
-                       "records do not pair up (one each per force-controlled tick expected)")
-    source = [m["source"] for _, m in du]
+    # One /reference, /e and /du per force-controlled tick, paired by their tick time (a log cut
+    # short by a signal may lack the last tick's records).
+    key = [round(t * 1e4) for t, _ in logs["/reference"]]
+    du_by = {round(t * 1e4): m for t, m in logs["/du"]}
+    e_by = {round(t * 1e4): m for t, m in logs["/e"]}
+    keep = [k in du_by and k in e_by for k in key]
+    ref = [r for r, ok in zip(logs["/reference"], keep, strict=True) if ok]
+    t_ref = t_ref[np.asarray(keep, dtype=bool)]
+    du = [du_by[k] for k, ok in zip(key, keep, strict=True) if ok]
+    e_msgs = [e_by[k] for k, ok in zip(key, keep, strict=True) if ok]
+    source = [m["source"] for m in du]
     support = np.array([m["support"] for _, m in ref], dtype=bool)
     load = np.array([m.get("load", [0.0] * 4) for _, m in ref], dtype=float)
     eligible = (support.sum(axis=1) == 2) & ~np.any((~support) & (load > 0.0), axis=1)
@@ -273,7 +279,7 @@ def network_metrics(logs: dict[str, list], modes: Any, tr: dict[str, np.ndarray]
     regions = {m.get("pair"): m.get("region") for _, m in logs["/selector"] if m.get("event") == "loaded"}
     nn = np.array([s == "nn" for s in source], dtype=bool)
     pairs = np.array([m.get("pair", "") for _, m in ref])
-    e = np.array([m["e"] for _, m in e_msgs], dtype=float)
+    e = np.array([m["e"] for m in e_msgs], dtype=float).reshape(-1, 12)
     by_pair: dict[str, float | None] = {}
     n_in = n_in_true = n_all = 0
     for pair, region in sorted((k, v) for k, v in regions.items() if k):
