@@ -151,12 +151,12 @@ class LyapunovWatch:
     def __init__(self, region: CertifiedRegion, cfg: WatchConfig, dt: float = CONTROL_DT) -> None:
         beta = math.exp(-2.0 * (region.sigma_per_s or 0.0) * dt)
         self.n, self.persist = cfg.window_ticks, cfg.persist_ticks
-        lags = np.arange(self.n + 1, dtype=float)
-        self.g = beta ** (lags / 2.0)  # g[j]: the certified shrink of √V over j ticks
+        # Plain lists: a tick reads three scalars, faster from a list than from numpy arrays.
+        self.g = [beta ** (j / 2.0) for j in range(self.n + 1)]  # g[j]: the certified shrink of √V over j ticks
         b = np.asarray(cfg.noise_e, dtype=float) / region.e_scale
         self.nu = math.sqrt(float(np.diag(region.P) @ (b * b)))
-        self.allowance = (1.0 + self.g) * self.nu
-        self._buf = np.zeros(self.n)
+        self.allowance = [(1.0 + g) * self.nu for g in self.g]
+        self._buf = [0.0] * self.n
         self._k = 0  # ticks seen
         self._over = 0  # consecutive ticks over the bound
 
@@ -167,9 +167,9 @@ class LyapunovWatch:
         why = ""
         if k > 0:
             j = k if k < n else n
-            s_old = float(self._buf[(k - j) % n])
-            g = float(self.g[j])
-            allow = float(self.allowance[j])
+            s_old = self._buf[(k - j) % n]
+            g = self.g[j]
+            allow = self.allowance[j]
             self._over = self._over + 1 if s > g * s_old + allow else 0
             if self._over >= self.persist:
                 why = (f"V grew beyond its certificate: √V {s:.3g} > {g:.3f} × {s_old:.3g} {j} ticks before + noise "
