@@ -37,8 +37,8 @@ def _run(out: Path, duration: float, models: Path | None = None) -> dict:
            str(duration), "--out", str(out), "--json"]
     if models is not None:
         cmd += ["--models", str(models)]
-    # A loaded 2-core host runs lockstep at ~0.12× real time.
-    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120 + 15 * duration)
+    # A loaded 2-core host ran lockstep at 0.06-0.12× real time.
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120 + 30 * duration)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     return json.loads((out / "report.json").read_text())
 
@@ -79,7 +79,7 @@ def test_zeroed_last_layer_gives_way_to_the_teacher_short(tmp_path: Path) -> Non
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)
+@pytest.mark.timeout(2400)
 def test_zeroed_last_layer_gives_way_to_the_teacher_both_pairs(tmp_path: Path) -> None:
     models = write_models(tmp_path / "models", zero_w3=True)
     out = tmp_path / "run"
@@ -89,7 +89,7 @@ def test_zeroed_last_layer_gives_way_to_the_teacher_both_pairs(tmp_path: Path) -
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)
+@pytest.mark.timeout(2400)
 def test_a_balancing_network_under_the_constructed_certificate_is_not_handed_over(tmp_path: Path) -> None:
     """The control of the zeroed-network test: the same certificate, the shipped weights."""
     models = write_models(tmp_path / "models")
@@ -136,7 +136,7 @@ def test_shipped_networks_balance_their_two_leg_phase_short(tmp_path: Path) -> N
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)
+@pytest.mark.timeout(2400)
 def test_shipped_networks_balance_both_pairs(tmp_path: Path) -> None:
     out = tmp_path / "run"
     rep = _run(out, 62.0)
