@@ -179,7 +179,7 @@ def controller_metrics(run_dir: Path, tr: dict[str, np.ndarray], plots: bool = T
     """Metrics against the reference the controller logged, measured on ground truth."""
     from tools import metrics as M
 
-    topics = ["/reference", "/mode", "/estimate", "/gait/touchdown"]
+    topics = ["/reference", "/mode", "/estimate", "/gait/touchdown", "/gait/step", "/du", "/e", "/selector"]
     logs = read_topics(run_dir / "run.mcap", topics)
     out: dict[str, Any] = {}
     modes_msgs = logs["/mode"]
@@ -214,6 +214,7 @@ def controller_metrics(run_dir: Path, tr: dict[str, np.ndarray], plots: bool = T
             out["support_slip_max_m"], _ = M.support_slip_max(tr["t"], tr["feet_pos"], t_ref, support)
         i0 = M.align(tr["t"], t_ref[:1])[0]
         out["distance_m"] = float(tr["com_pos"][-1, 0] - tr["com_pos"][i0, 0])
+        out.update(network_metrics(logs, modes, tr, t_ref))
         if plots:
             from tools.plots import plot_com_error
 
@@ -236,6 +237,82 @@ def controller_metrics(run_dir: Path, tr: dict[str, np.ndarray], plots: bool = T
         fh = read_topics(run_dir / "truth.mcap", ["/terrain/footholds"])["/terrain/footholds"]
         footholds = fh[-1][1]["footholds"] if fh else []
         plot_trajectories_3d(run_dir / "trajectories_3d.png", tr["com_pos"], tr["feet_pos"], footholds)
+    return out
+
+
+def network_metrics(logs: dict[str, list], modes: Any, tr: dict[str, np.ndarray], t_ref: np.ndarray) -> dict[str, Any]:
+    """Who balanced the two-leg phases, how much of the network's time its error was inside its
+    certified region, and the true CoM's distance from the planner's step target at each phase's end.
+
+    ``two_leg_phases``, ``network_phases`` (phases the network ran to their end) and
+    ``network_tick_share_two_leg``: :func:`tools.metrics.network_phase_stats` on the per-tick
+    ``/du`` source and ``/reference`` stance. ``network_ticks_in_region_share``: network ticks whose
+    logged error e (the controller's, the one the selector judged) is inside the region of the
+    /selector "loaded" record of their pair, over the network ticks of pairs that have one (None
+    when none has: no certified region); ``network_ticks_in_region_by_pair`` the same per pair;
+    ``network_ticks_in_region_share_truth`` the same with the error on ground truth
+    (:func:`tools.metrics.truth_errors`), where the estimate's error would hide a tick outside.
+    ``com_error_to_step_target_{mean,max}_m``: ground truth (truth.mcap) at the last tick of each
+    two-leg phase against the step's CoM target (the gait's /gait/step ``com_target``; on the balance
+    schedule the set-point of the phase's first tick: the support-line point the plan chose, on the
+    feet as they stood at lift-off), horizontal [m]; ``..._phases`` how many phases it covers.
+    """
+    from tools import metrics as M
+
+    out: dict[str, Any] = {}
+    phases = M.two_leg_phases(modes)
+    # One /reference, /e and /du per force-controlled tick, paired by their tick time (a log cut
+    # short by a signal may lack the last tick's records).
+    key = [round(t * 1e4) for t, _ in logs["/reference"]]
+    du_by = {round(t * 1e4): m for t, m in logs["/du"]}
+    e_by = {round(t * 1e4): m for t, m in logs["/e"]}
+    keep = [k in du_by and k in e_by for k in key]
+    ref = [r for r, ok in zip(logs["/reference"], keep, strict=True) if ok]
+    t_ref = t_ref[np.asarray(keep, dtype=bool)]
+    du = [du_by[k] for k, ok in zip(key, keep, strict=True) if ok]
+    e_msgs = [e_by[k] for k, ok in zip(key, keep, strict=True) if ok]
+    source = [m["source"] for m in du]
+    support = np.array([m["support"] for _, m in ref], dtype=bool)
+    load = np.array([m.get("load", [0.0] * 4) for _, m in ref], dtype=float)
+    eligible = (support.sum(axis=1) == 2) & ~np.any((~support) & (load > 0.0), axis=1)
+    out.update(M.network_phase_stats(phases, t_ref, source, eligible))
+    regions = {m.get("pair"): m.get("region") for _, m in logs["/selector"] if m.get("event") == "loaded"}
+    nn = np.array([s == "nn" for s in source], dtype=bool)
+    pairs = np.array([m.get("pair", "") for _, m in ref])
+    e = np.array([m["e"] for m in e_msgs], dtype=float).reshape(-1, 12)
+    by_pair: dict[str, float | None] = {}
+    n_in = n_in_true = n_all = 0
+    for pair, region in sorted((k, v) for k, v in regions.items() if k):
+        sel = nn & (pairs == pair)
+        if region is None or not sel.any():
+            by_pair[pair] = None
+            continue
+        P, scale = np.asarray(region["P"], dtype=float), np.asarray(region["e_scale"], dtype=float)
+        inside = M.region_levels(e[sel], P, scale) <= 1.0
+        rs = [m for (_, m), keep in zip(ref, sel, strict=True) if keep]
+        e_true = M.truth_errors(tr["t"], tr["com_pos"], tr["base_quat"], tr["base_angvel"], t_ref[sel],
+                                np.array([m["p_com_d"] for m in rs], dtype=float),
+                                np.array([m["v_com_d"] for m in rs], dtype=float),
+                                np.array([m["quat_d"] for m in rs], dtype=float))
+        by_pair[pair] = float(inside.mean())
+        n_in, n_all = n_in + int(inside.sum()), n_all + int(sel.sum())
+        n_in_true += int((M.region_levels(e_true, P, scale) <= 1.0).sum())
+    out["network_ticks_in_region_share"] = n_in / n_all if n_all else None
+    out["network_ticks_in_region_share_truth"] = n_in_true / n_all if n_all else None
+    out["network_ticks_in_region_by_pair"] = by_pair
+    steps = [m for _, m in logs["/gait/step"]]
+    targets: list[np.ndarray | None] = []
+    for _, a, b in phases:
+        if steps:
+            cands = [m for m in steps if float(m["t"]) <= a + 1e-6]  # the step being taken: the last planned
+            targets.append(np.asarray(cands[-1]["com_target"], dtype=float) if cands else None)
+        else:
+            first = np.flatnonzero((t_ref >= a) & (t_ref < b))
+            targets.append(np.asarray(ref[int(first[0])][1]["p_com_d"][:2], dtype=float) if first.size else None)
+    err = M.step_target_errors(phases, tr["t"], tr["com_pos"], targets)
+    out["com_error_to_step_target_mean_m"] = float(np.mean(err)) if err.size else None
+    out["com_error_to_step_target_max_m"] = float(np.max(err)) if err.size else None
+    out["com_error_to_step_target_phases"] = int(err.size)
     return out
 
 
@@ -283,6 +360,13 @@ _SUMMARY_KEYS = (
     "cycles",
     "distance_m",
     "two_leg_hold_s",
+    "two_leg_phases",
+    "network_phases",
+    "network_tick_share_two_leg",
+    "network_ticks_in_region_share",
+    "network_ticks_in_region_share_truth",
+    "com_error_to_step_target_mean_m",
+    "com_error_to_step_target_max_m",
     "com_rmse_hold_m",
     "com_max_hold_m",
     "estimator_pos_drift_max_m",
