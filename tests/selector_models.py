@@ -29,7 +29,7 @@ def teacher_loop_certificate(meta: dict, cert: dict, e_scale: np.ndarray) -> dic
     """A feasible certificate dict built from the teacher's LQR loop (module docstring)."""
     nm = meta["nominal_model"]
     A_d, B_d = np.asarray(nm["A_d"]), np.asarray(nm["B_d"])
-    K = np.asarray(cert["teacher_lqr"]["K"])
+    K = np.asarray((cert.get("teacher") or cert.get("teacher_lqr"))["K"])
     Q, R = lqr_weights(2)
     S = np.diag(e_scale)
     A_cl = A_d - B_d @ K
@@ -44,15 +44,20 @@ def teacher_loop_certificate(meta: dict, cert: dict, e_scale: np.ndarray) -> dic
             "P": P.tolist(), "e_scale": list(map(float, e_scale)), "sigma_cert_per_s": -np.log(beta) / (2 * CONTROL_DT)}
 
 
-def write_models(out: Path, zero_w3: bool = False, family: dict | None = None) -> Path:
+def write_models(out: Path, zero_w3: bool = False, family: dict | None = None, real: bool = False) -> Path:
     """lfrh.npz and rflh.npz in ``out``: the shipped weights (W3 zeroed if asked) with the
-    constructed certificate, and ``family`` as meta.certified_family if given."""
+    constructed certificate (``real``: the file's own certificate, which must be feasible), and
+    ``family`` as meta.certified_family if given."""
     out.mkdir(parents=True, exist_ok=True)
     for pair in PAIRS:
         pol, cert, meta = load_model(SHIPPED / f"{pair}.npz")
         W3 = np.zeros_like(pol.W3) if zero_w3 else pol.W3
         new = TanhPolicy(pol.W1, pol.W2, W3, pol.e_scale, pol.du_scale)
-        c = teacher_loop_certificate(meta, cert, pol.e_scale)
+        if real:
+            assert cert.get("feasible"), f"{pair}: the shipped certificate is not feasible"
+            c = cert
+        else:
+            c = teacher_loop_certificate(meta, cert, pol.e_scale)
         m = dict(meta)
         if family is not None:
             m["certified_family"] = family
