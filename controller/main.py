@@ -177,6 +177,8 @@ def run_controller(opts: ControllerOptions) -> dict:
     quiet_gc()
     prompt_threads()
     t_start = time.monotonic()
+    cpu_start = time.process_time()
+    cpu_first: float | None = None  # process CPU time when the first state was accepted
     reason = "duration"
     try:
         while not stop.flag:
@@ -222,6 +224,8 @@ def run_controller(opts: ControllerOptions) -> dict:
                     # here with the slack, 0.015-0.025 with 1 ns slack and normal I/O threads).
                     precise_timers()
             last_state_wall = now
+            if cpu_first is None:
+                cpu_first = time.process_time()
             footholds = link.latest_footholds()
             mode_before = ctrl.mem.mode
             decisions = []
@@ -276,6 +280,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         if stop.flag:
             reason = "signal"
     finally:
+        cpu_end = time.process_time()
         link.close()
         if log is not None:
             log.close()
@@ -303,6 +308,10 @@ def run_controller(opts: ControllerOptions) -> dict:
         "fault_log": fault_log,
         "selector": list(ctrl.selector_log),
         "peak_rss_mb": peak_rss_mb(),
+        # CPU time of the whole process (control, log, Zenoh's threads) from the first state to the
+        # last command, and per tick.
+        "process_cpu_s": cpu_end - (cpu_first if cpu_first is not None else cpu_start),
+        "process_cpu_us_per_tick": (cpu_end - (cpu_first or cpu_start)) / ticks * 1e6 if ticks else None,
     }
     if ctrl.collector is not None:
         summary["collect"] = ctrl.collector.summary()

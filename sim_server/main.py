@@ -73,6 +73,7 @@ class SimResult:
     reason: str  # why it stopped: duration | signal | no_controller
     io_threads: dict = field(default_factory=dict)  # IoThreads.to_dict() once a controller spoke
     physics_us: list[float] = field(default_factory=list)  # [µs wall] each tick's 10 physics steps
+    process_cpu_s: float = 0.0  # the whole process's CPU time (all threads) over the run's loop [s]
 
     def _physics_pct(self, p: float) -> float | None:
         return float(np.percentile(self.physics_us, p)) if self.physics_us else None
@@ -93,6 +94,10 @@ class SimResult:
             # this host needs for the simulation itself, whatever the controller does.
             "physics_us_p50": self._physics_pct(50),
             "physics_us_p99": self._physics_pct(99),
+            # CPU time of the whole process (physics, codec, publishing, Zenoh's threads) over the
+            # loop, and per tick: what the simulator costs the host besides its physics.
+            "process_cpu_s": self.process_cpu_s,
+            "process_cpu_us_per_tick": self.process_cpu_s / self.ticks * 1e6 if self.ticks else None,
         }
 
 
@@ -114,6 +119,7 @@ def run_sim(opts: SimOptions) -> SimResult:
             metadata={"scenario": json.dumps(scenario_to_dict(sc)), "clock": opts.clock},
         )
     wall0 = time.monotonic()
+    cpu0 = time.process_time()
     reason = "duration"
     link = SimLink(opts.link)
     io_threads: dict = {}
@@ -176,6 +182,7 @@ def run_sim(opts: SimOptions) -> SimResult:
             if io.threads or opts.clock == "realtime":
                 precise = precise_timers()
         wall0 = time.monotonic()
+        cpu0 = time.process_time()
         if started:
             if opts.clock == "lockstep":
                 state = _lockstep_loop(
@@ -190,6 +197,7 @@ def run_sim(opts: SimOptions) -> SimResult:
             reason = "signal"
     finally:
         wall = time.monotonic() - wall0
+        cpu_s = time.process_time() - cpu0
         link.close()
         if truth_log is not None:
             truth_log.close()
@@ -213,6 +221,7 @@ def run_sim(opts: SimOptions) -> SimResult:
         reason=reason,
         io_threads=io_threads,
         physics_us=physics_us,
+        process_cpu_s=cpu_s,
     )
     if opts.out_dir is not None:
         (Path(opts.out_dir) / "sim_summary.json").write_text(json.dumps(result.to_dict(), indent=2))

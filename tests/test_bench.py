@@ -34,6 +34,11 @@ KEYS = [
     "certify_s",
     "controller_rss_mb",
     "sim_rss_mb",
+    "step_cpu_us_p50",
+    "step_cpu_us_p99",
+    "controller_cpu_us_per_tick",
+    "sim_cpu_us_per_tick",
+    "host_yardstick_s",
 ]
 
 
@@ -76,3 +81,22 @@ def test_full_bench_steps_run_on_a_collect_logs_recorded_inputs(tmp_path: Path) 
     syn = synthetic_data(cfg, SHIPPED_MODELS / "rflh.npz")
     # Synthetic targets in network coordinates are of the recorded data's order (|y| ~ 1).
     assert 0.1 < float(np.median(np.abs(syn.y))) < 10.0 and syn.start is not None
+
+
+def test_markdown_table_is_headed_by_command_commit_and_date() -> None:
+    from tools.bench import to_markdown
+
+    res = {
+        "machine": {"cpu": "x", "cores": 2, "python": "3.11"},
+        "quick": True,
+        "step_cpu_us_p50": 250.0,
+        "step_cpu_us_p99": 600.0,
+        "host_yardstick_s": 0.05,
+        "_step_cpu": {"how": "replay | in process", "target": "p50 <= 300, p99 <= 700",
+                      "groups": {"vbl_four_leg": {"p50": 250.0, "p99": 600.0, "max": 900.0, "ticks": 10}}},
+    }
+    md = to_markdown(res, "ultraslow bench --markdown docs/performance.md")
+    head = md.splitlines()[2]
+    assert "`ultraslow bench --markdown docs/performance.md`" in head and "commit" in head and "UTC" in head
+    assert "| `step_cpu_us_p50` | 250 | p50 <= 300, p99 <= 700 | replay / in process |" in md
+    assert "| vbl_four_leg | 10 | 250 | 600 | 900 |" in md

@@ -199,6 +199,8 @@ def bench_stack(cfg: BenchConfig, policies: list[str], tmp: Path) -> dict[str, A
         out[f"tick_latency_us_p99_{pol}"] = r["ctl"]["tick_latency_us_p99"]
         out[f"controller_rss_mb_{pol}"] = r["ctl"].get("peak_rss_mb")
         out["sim_rss_mb"] = max(out.get("sim_rss_mb", 0.0), r["sim"].get("peak_rss_mb", 0.0))
+        out[f"controller_cpu_us_per_tick_{pol}"] = r["ctl"]["process_cpu_us_per_tick"]
+        out[f"sim_cpu_us_per_tick_{pol}"] = r["sim"]["process_cpu_us_per_tick"]
         out[f"_stack_lockstep_{pol}"] = {
             "how": f"`ultraslow run --scenario balance --policy {pol}` (one diagonal, {cfg.stack_hold_s} s hold) in "
             "lockstep over Zenoh, two OS processes; rtf = simulated s / sim-process wall s; latency = state "
@@ -210,6 +212,61 @@ def bench_stack(cfg: BenchConfig, policies: list[str], tmp: Path) -> dict[str, A
         out["tick_latency_us_p50"] = out[f"tick_latency_us_p50_{policies[-1]}"]
         out["tick_latency_us_p99"] = out[f"tick_latency_us_p99_{policies[-1]}"]
         out["controller_rss_mb"] = max(out[f"controller_rss_mb_{p}"] or 0.0 for p in policies)
+        last = policies[-1]
+        out["controller_cpu_us_per_tick"] = out[f"controller_cpu_us_per_tick_{last}"]
+        out["sim_cpu_us_per_tick"] = out[f"sim_cpu_us_per_tick_{last}"]
+        out["_process_cpu"] = {
+            "how": f"the lockstep {last} run above, logs on: each process's CPU time (all its threads; "
+            "time.process_time) from its first state/command to its last, divided by its ticks",
+            "target": "controller <= 600, simulator <= 1000",
+        }
+    return out
+
+
+def host_yardstick(n: int = 300_000) -> float:
+    """Seconds of a fixed pure-Python loop (integer and float arithmetic, a list append): how fast
+    this host runs plain Python right now, to read the figures measured beside it."""
+    t0 = time.perf_counter()
+    acc: list[float] = []
+    x = 0.0
+    for i in range(n):
+        x = x * 0.5 + (i % 7) * 1.25
+        if i % 1000 == 0:
+            acc.append(x)
+    return time.perf_counter() - t0
+
+
+def bench_tick(policies: list[str], tmp: Path) -> dict[str, Any]:
+    """The state-to-command path's CPU time per tick in process: each lockstep log of
+    :func:`bench_stack` replayed through a fresh controller of its policy (``ultraslow replay``:
+    decode state -> step_command -> encode command, the thread's CPU time), four-leg and two-leg
+    ticks apart; the headline keys are the worst of the four groups."""
+    from tools.replay import replay
+
+    out: dict[str, Any] = {}
+    groups: dict[str, dict[str, float]] = {}
+    diffs: dict[str, float] = {}
+    for pol in policies:
+        res = replay(tmp / f"lockstep-{pol}" / "run.mcap")
+        diffs[pol] = max(res.max_abs_diff.values())
+        for name, us in res.cpu_by_mode().items():
+            key = f"{pol}_{name}"
+            groups[key] = {"p50": _pct(us, 50), "p99": _pct(us, 99), "max": float(us.max()), "ticks": len(us)}
+            out[f"step_cpu_us_p50_{key}"] = groups[key]["p50"]
+            out[f"step_cpu_us_p99_{key}"] = groups[key]["p99"]
+    if not groups:
+        raise RuntimeError("bench: the replayed logs hold no four-leg or two-leg tick")
+    out["step_cpu_us_p50"] = max(g["p50"] for g in groups.values())
+    out["step_cpu_us_p99"] = max(g["p99"] for g in groups.values())
+    out["_step_cpu"] = {
+        "how": "`ultraslow replay` of each lockstep log above in this process: per tick the thread's CPU time "
+        "from the state's bytes to the command's bytes (decode, Controller.step_command, encode); the work after "
+        "the command (after_command, take_log) untimed; headline = worst over "
+        + ", ".join(f"{k} ({g['ticks']} ticks)" for k, g in groups.items()),
+        "groups": groups,
+        "replay_max_abs_diff": diffs,
+        "target": "p50 <= 300, p99 <= 700",
+    }
     return out
 
 
@@ -490,6 +547,7 @@ def run_bench(cfg: BenchConfig, echo: Callable[[str], None] | None = None) -> di
             ("simulator", lambda: bench_sim(cfg)),
             ("transports", lambda: bench_rtt(cfg)),
             ("stack", lambda: bench_stack(cfg, available_policies(), tmp)),
+            ("tick", lambda: bench_tick(available_policies(), tmp)),
             ("realtime", lambda: bench_realtime(cfg, available_policies()[-1], tmp)),
         ]
         data: list[BenchData] = []
@@ -509,11 +567,100 @@ def run_bench(cfg: BenchConfig, echo: Callable[[str], None] | None = None) -> di
 
             stages.append(("collect", collect))
         stages += [("steps", lambda: bench_steps(cfg, data[0])), ("trainer", lambda: bench_trainer(cfg, data[0]))]
+        yard: dict[str, float] = {}
         for name, fn in stages:
+            yard[name] = host_yardstick()  # before each stage: the host's speed in that spell
             t0 = time.perf_counter()
             if echo:
                 echo(f"bench: {name} ...")
             res.update(fn())
             res[f"_stage_s_{name}"] = time.perf_counter() - t0
+    res["host_yardstick_s"] = float(np.median(list(yard.values())))
+    res["_host_yardstick"] = {
+        "how": "a fixed pure-Python loop (300 000 iterations of float and integer arithmetic), timed before each "
+        "stage; the key is the median, per stage in `stages`: a figure from a slow spell shows as a larger yardstick",
+        "stages": yard,
+    }
     res["bench_s"] = time.perf_counter() - t_all
     return res
+
+
+#: Keys of the markdown table, in its order (those present in the result).
+MARKDOWN_KEYS = (
+    "step_cpu_us_p50", "step_cpu_us_p99", "controller_cpu_us_per_tick", "sim_cpu_us_per_tick",
+    "stack_lockstep_rtf_nn", "stack_lockstep_rtf_vbl", "realtime_deadline_miss_rate", "host_yardstick_s",
+    "tick_latency_us_p50", "tick_latency_us_p99", "sim_rtf", "zenoh_rtt_us_p50", "zenoh_rtt_us_p99",
+    "can_rtt_us_p50", "can_rtt_us_p99", "nn_step_us", "vbl_qp_step_us", "nn_vs_qp_speedup",
+    "phase2_macro_iter_s", "certify_s", "controller_rss_mb", "sim_rss_mb",
+)
+
+
+def _commit() -> str:
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True)
+    except OSError:
+        return "unknown (no git)"
+    if head.returncode != 0:
+        return "unknown (not a git checkout)"
+    return head.stdout.strip() + (" with uncommitted changes" if dirty.stdout.strip() else "")
+
+
+def _how_of(res: dict[str, Any], key: str) -> dict[str, Any]:
+    """The ``_...`` entry that explains ``key`` (its ``how`` and ``target``)."""
+    names = {
+        "step_cpu_us_p50": "_step_cpu", "step_cpu_us_p99": "_step_cpu",
+        "controller_cpu_us_per_tick": "_process_cpu", "sim_cpu_us_per_tick": "_process_cpu",
+        "realtime_deadline_miss_rate": "_realtime_deadline_miss_rate", "host_yardstick_s": "_host_yardstick",
+        "sim_rtf": "_sim_rtf", "nn_step_us": "_steps", "vbl_qp_step_us": "_steps", "nn_vs_qp_speedup": "_steps",
+        "phase2_macro_iter_s": "_trainer", "certify_s": "_trainer",
+    }
+    name = names.get(key)
+    if name is None:
+        for pre in ("stack_lockstep_", "tick_latency_"):
+            if key.startswith(pre):
+                name = f"_stack_lockstep_{key.rsplit('_', 1)[-1]}"
+        for t in ("zenoh", "can"):
+            if key.startswith(f"{t}_rtt"):
+                name = f"_{t}_rtt"
+    v = res.get(name or "", {})
+    return v if isinstance(v, dict) else {}
+
+
+def to_markdown(res: dict[str, Any], command: str) -> str:
+    """The measured table of a bench result, headed by the command, the commit and the date."""
+    import datetime
+
+    m = res.get("machine", {})
+    date = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    lines = [
+        "# Performance",
+        "",
+        f"Written by `{command}` at commit {_commit()} on {date}; "
+        f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, Python {m.get('python', '?')}"
+        f"{', quick (indicative only)' if res.get('quick') else ''}. "
+        f"Host yardstick {res.get('host_yardstick_s', float('nan')):.4f} s (a larger one: a slower spell).",
+        "",
+        "| key | value | target | how it was measured |",
+        "|---|---|---|---|",
+    ]
+    for k in MARKDOWN_KEYS:
+        if k not in res:
+            continue
+        v = res[k]
+        val = f"{v:.4g}" if isinstance(v, float) else str(v)
+        how = _how_of(res, k)
+        text = str(how.get("how", "")).replace("|", "/").replace("\n", " ")
+        lines.append(f"| `{k}` | {val} | {how.get('target', '')} | {text} |")
+    groups = res.get("_step_cpu", {}).get("groups", {})
+    if groups:
+        lines += ["", "State to command, CPU per tick in process [µs]:", "",
+                  "| policy, support | ticks | p50 | p99 | max |", "|---|---|---|---|---|"]
+        for g, v in groups.items():
+            lines.append(f"| {g} | {v['ticks']} | {v['p50']:.0f} | {v['p99']:.0f} | {v['max']:.0f} |")
+    return "\n".join(lines) + "\n"
+

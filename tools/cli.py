@@ -521,12 +521,28 @@ def bench(
             "a 2 s collect, 1 ADMM macro-iteration, one certificate scale); the figures are indicative only.",
         ),
     ] = False,
+    markdown: Annotated[
+        Path | None,
+        typer.Option(
+            "--markdown",
+            metavar="PATH",
+            help="Also write the measured figures as a markdown table to PATH (e.g. docs/performance.md), "
+            "headed by the command, the commit and the date.",
+        ),
+    ] = None,
     json_: JsonOpt = False,
 ) -> None:
     """Performance figures and ratios, measured side by side in one run (see README, Performance)."""
-    from tools.bench import BenchConfig, run_bench
+    from tools.bench import BenchConfig, run_bench, to_markdown
 
     res = run_bench(BenchConfig(quick=quick), echo=None if json_ else lambda m: typer.echo(m, err=True))
+    if markdown is not None:
+        cmd = "ultraslow bench" + (" --quick" if quick else "") + f" --markdown {markdown}"
+        try:
+            markdown.parent.mkdir(parents=True, exist_ok=True)
+            markdown.write_text(to_markdown(res, cmd))
+        except OSError as exc:
+            _fail(f"--markdown: cannot write {str(markdown)!r}: {exc.strerror}")
     if json_:
         typer.echo(json.dumps(res, indent=2))
         return

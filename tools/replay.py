@@ -32,6 +32,8 @@ class ReplayResult:
     max_abs_diff: dict[str, float]  # per command field, over all ticks and motors
     identical_commands: int  # ticks whose command fields equal the logged ones bit for bit
     step_us: np.ndarray | None = None  # per tick: state bytes decoded -> controller step -> command encoded
+    step_cpu_us: np.ndarray | None = None  # the same span's CPU time of this thread, per tick [µs]
+    modes: list[str] | None = None  # the controller's mode after each tick (STAND, FOUR_LEG, TWO_LEG_<pair>, DAMP)
 
     def to_dict(self) -> dict:
         return {
@@ -58,6 +60,19 @@ class ReplayResult:
             "step_us_max": float(x.max()),
         }
 
+    def cpu_by_mode(self) -> dict[str, np.ndarray]:
+        """Per-tick CPU time [µs] of the state-to-command path, grouped as ``four_leg`` (FOUR_LEG
+        ticks) and ``two_leg`` (TWO_LEG_* ticks); STAND and DAMP ticks are left out."""
+        if self.step_cpu_us is None or self.modes is None:
+            return {}
+        groups: dict[str, list[float]] = {"four_leg": [], "two_leg": []}
+        for us, mode in zip(self.step_cpu_us.tolist(), self.modes, strict=True):
+            if mode == "FOUR_LEG":
+                groups["four_leg"].append(us)
+            elif mode.startswith("TWO_LEG"):
+                groups["two_leg"].append(us)
+        return {k: np.asarray(v) for k, v in groups.items() if v}
+
 
 def replay(
     log_path: str | Path, policy: str | None = None, max_ticks: int | None = None, models_dir: Path | None = None
@@ -79,6 +94,8 @@ def replay(
 
     ctrl = Controller(ControllerConfig.for_scenario(sc, use, models_dir=models_dir or SHIPPED_MODELS_DIR))
     step_s: list[float] = []
+    cpu_ns: list[int] = []
+    modes: list[str] = []
     footholds: bytes | None = None
     pending: wire.Command | None = None
     diffs = {f: 0.0 for f in FIELDS}
@@ -90,12 +107,16 @@ def replay(
             if max_ticks is not None and ticks >= max_ticks:
                 break
             raw = base64.b64decode(msg["raw"])
+            c0 = time.thread_time_ns()
             t0 = time.perf_counter()
             st = wire.decode_state(raw)
             jc = ctrl.step_command(st, footholds)
             cmd = wire.Command(seq=0, ack=st.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
             wire.encode_command(cmd)
-            step_s.append(time.perf_counter() - t0)
+            t1 = time.perf_counter()
+            cpu_ns.append(time.thread_time_ns() - c0)
+            step_s.append(t1 - t0)
+            modes.append(ctrl.mem.mode.value)
             # As the controller process does once the command is out (not timed: off that path).
             ctrl.after_command()
             ctrl.take_log()
@@ -119,4 +140,6 @@ def replay(
         max_abs_diff=diffs,
         identical_commands=identical,
         step_us=np.asarray(step_s) * 1e6,
+        step_cpu_us=np.asarray(cpu_ns, dtype=float) * 1e-3,
+        modes=modes,
     )
