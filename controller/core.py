@@ -607,10 +607,22 @@ def _com_model_record(p_com: np.ndarray, ms: ModelState, payload: PayloadEstimat
 def _log_balance(info: dict[str, dict], plan: sched.PhasePlan, out: BalanceOutput) -> None:
     """/reference, /e, /du, /u and /qp of a force-controlled tick (built when taken)."""
     info["/reference"] = partial(_reference_record, plan, out)
-    info["/e"] = partial(lambda o: {"e": _arr(o.e)}, out)
-    info["/du"] = partial(lambda o: {"du": _arr(o.delta_f), "source": o.source}, out)
-    info["/u"] = partial(lambda o: {"f_world": _arr(o.f_world)}, out)
+    info["/e"] = partial(_e_record, out)
+    info["/du"] = partial(_du_record, out)
+    info["/u"] = partial(_u_record, out)
     info["/qp"] = partial(_qp_record, out)
+
+
+def _e_record(out: BalanceOutput) -> dict:
+    return {"e": _arr(out.e)}
+
+
+def _du_record(out: BalanceOutput) -> dict:
+    return {"du": _arr(out.delta_f), "source": out.source}
+
+
+def _u_record(out: BalanceOutput) -> dict:
+    return {"f_world": _arr(out.f_world)}
 
 
 def _reference_record(plan: sched.PhasePlan, out: BalanceOutput) -> dict:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import json
 import struct
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,7 +21,6 @@ import numpy as np
 
 from go2 import wire
 from go2.constants import TICK_UNIT_S
-from go2.mcaplog import McapLog
 from go2.mcaplog import log_array as _arr
 from go2.procinfo import StopOnSignals, peak_rss_mb, precise_timers, prompt_threads, quiet_gc, report_io_threads
 from go2.scenario import Scenario, scenario_to_dict
@@ -29,6 +29,8 @@ from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkC
 from .collect import CollectConfig
 from .core import Controller, ControllerConfig, JointCommand, Mode
 from .faults import FaultRules, FaultRulesConfig
+from .logwriter import LogWriter
+from .ticklog import TickPacker
 
 
 @dataclass(frozen=True)
@@ -88,7 +90,9 @@ def _tick_records(
     """One tick's log records, in the order they are stored: /fault decisions, new footholds,
     the state and the command (decoded values and raw wire bytes), the tick's timing, then the
     controller's own records (:meth:`Controller.take_log_later`); the costly ones as functions
-    that build them (McapLog.write_later builds each in its turn)."""
+    that build them. The reference of the log's layout: the control loop sends the same tick as
+    one frame to the writer process (:class:`controller.ticklog.TickPacker`), which rebuilds these
+    records from it byte for byte (``tests/test_ticklog.py``)."""
     out: list[tuple[str, dict | Callable[[], dict]]] = [("/fault", rec) for rec in faults]
     if footholds is not None:
         out.append(("/footholds", {"raw": footholds.decode()}))
@@ -150,9 +154,10 @@ def run_controller(opts: ControllerOptions) -> dict:
         if opts.collect is not None:
             metadata["collect_pair"] = opts.collect.pair
             metadata["collect"] = json.dumps(opts.collect.to_dict())
-        # Deferred: each tick's messages are encoded at once and stored while the loop waits for
-        # the next state (McapLog.pump), so the log never stands between a state and its command.
-        log = McapLog(Path(opts.out_dir) / "run.mcap", metadata=metadata, deferred=True)
+        # The log is written by another process (controller.logwriter): each tick hands it one frame
+        # of raw bytes, once its command is out; encoding, compressing and writing run there.
+        log = LogWriter(Path(opts.out_dir) / "run.mcap", metadata=metadata)
+        packer = TickPacker()
     link = _ArrivalClockLink(opts.link)
     rx_link = (
         FaultyLink(
@@ -173,6 +178,7 @@ def run_controller(opts: ControllerOptions) -> dict:
     last_state_wall: float | None = None
     last_footholds: bytes | None = None
     io_threads: dict | None = None
+    log_warned = False
     states_skipped = 0  # stale states skipped because a newer one was already waiting
     quiet_gc()
     prompt_threads()
@@ -185,8 +191,6 @@ def run_controller(opts: ControllerOptions) -> dict:
             # Faults start with the run: until the first command is sent the states (the
             # simulator's first one, republished at t = 0) come straight from the link.
             src = rx_link if seq >= 0 else link
-            if log is not None and log.pending:
-                log.pump(src.state_pending)
             payload = src.recv_state(0.05)
             now = time.monotonic()
             if payload is None:
@@ -266,14 +270,15 @@ def run_controller(opts: ControllerOptions) -> dict:
                 new_footholds = footholds if footholds is not None and footholds != last_footholds else None
                 if new_footholds is not None:
                     last_footholds = new_footholds
-                # The tick's whole log in one append: built, encoded and stored while the loop waits.
-                log.write_later(
-                    t,
-                    partial(
-                        _tick_records, msg, payload, seq, cmd_payload, jc, lat_us, tick_cpu_us,
-                        fault_recs, new_footholds, records,
-                    ),
+                # The tick's whole log as one frame of raw values, to the writer process.
+                log.send(
+                    packer.pack(
+                        t, msg, payload, seq, cmd_payload, jc, lat_us, tick_cpu_us, fault_recs, new_footholds, records
+                    )
                 )
+                if not log.alive and not log_warned:
+                    print(f"error: {log.error}; control goes on, the log ends there", file=sys.stderr, flush=True)
+                    log_warned = True
             if opts.duration_s is not None and t >= opts.duration_s - 1e-9:
                 reason = "duration"
                 break
@@ -282,8 +287,7 @@ def run_controller(opts: ControllerOptions) -> dict:
     finally:
         cpu_end = time.process_time()
         link.close()
-        if log is not None:
-            log.close()
+        log_info = log.close() if log is not None else None
         stop.restore()
     lat = np.asarray(latencies_us) if latencies_us else np.zeros(1)
     cpu = np.asarray(cpu_us) if cpu_us else np.zeros(1)
@@ -313,6 +317,10 @@ def run_controller(opts: ControllerOptions) -> dict:
         "process_cpu_s": cpu_end - (cpu_first if cpu_first is not None else cpu_start),
         "process_cpu_us_per_tick": (cpu_end - (cpu_first or cpu_start)) / ticks * 1e6 if ticks else None,
     }
+    if log_info is not None:
+        # The writer process's frames, exit and CPU time (not in process_cpu_s above); an error
+        # says from which tick on the log is missing.
+        summary["log_writer"] = log_info
     if ctrl.collector is not None:
         summary["collect"] = ctrl.collector.summary()
     if opts.out_dir is not None:
