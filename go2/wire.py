@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from numba import njit, types
 
 from go2.constants import N_MOTORS
 
@@ -274,6 +275,91 @@ _IMU_I16_INDEX = np.array([(13 + r) * 8 + 4 + c for r, n in enumerate((4, 3, 3, 
 #: seq, tick (record 0); IMU_QUAT w, x, y, z (record 13, bytes 216..223); the reserved u16 of
 #: IMU_GYRO (bytes 238..239) and IMU_ACC (bytes 254..255).
 _ST_SCALARS = struct.Struct("<8xII" "200x4h" "14xH" "14xH")
+# --- Compiled kernels of the per-tick paths ---------------------------------------------
+# numba, cached on disk and compiled at import (explicit signatures): the numpy code's arithmetic
+# in the same order per value (no fast-math; each value one chain of IEEE operations), so bytes
+# and values are those of the numpy path bit for bit (tests/test_wire_compiled.py compares them).
+# Numpy on these 12-motor arrays spends most of its time dispatching; here a message is one call.
+# The constants below are read by the kernels as globals (frozen into the compiled code).
+_K_CMD_WORD = np.ascontiguousarray(_CMD_WORD_INDEX, dtype=np.int64)
+_K_ST_WORD = np.ascontiguousarray(_ST_WORD_INDEX, dtype=np.int64)
+_K_ST_TF = np.ascontiguousarray(_ST_TEMP_FLAGS_INDEX, dtype=np.int64)
+_K_IMU = np.ascontiguousarray(_IMU_I16_INDEX, dtype=np.int64)
+_K_U64 = np.uint64
+#: A message's bytes as numpy sees them (``np.frombuffer`` of bytes: read-only).
+_K_BYTES = types.Array(types.uint8, 1, "C", readonly=True)
+_K_F8_2 = types.float64[:, ::1]
+
+
+@njit(cache=True, nogil=True)
+def _k_motor_values(buf, word_index, shift, mask, span, umax, lo):  # type: ignore[no-untyped-def]
+    """:func:`_motor_values` compiled: x[r, c] = ((word >> shift) & mask) * span / umax + lo."""
+    rows, cols = word_index.shape
+    out = np.empty((rows, cols))
+    for r in range(rows):
+        for c in range(cols):
+            off = word_index[r, c] * 8
+            w = _K_U64(0)
+            for b in range(8):
+                w = (w << _K_U64(8)) | _K_U64(buf[off + b])
+            u = (w >> shift[r, c]) & mask[r, c]
+            out[r, c] = np.float64(u) * span[r, c] / umax[r, c] + lo[r, c]
+    return out
+
+
+@njit(types.Tuple((_K_F8_2, types.uint8[:, ::1], types.float64[::1]))(_K_BYTES), cache=True, nogil=True)
+def _k_state_values(buf):  # type: ignore[no-untyped-def]
+    """The motor values (3, 12), temperature and flags bytes (2, 12) and the IMU/foot values (14,)
+    of a canonical state message: what decode_state read with numpy."""
+    x = _k_motor_values(buf, _K_ST_WORD, _ST_SHIFT, _ST_MASK, _ST_SPAN, _ST_UMAX, _ST_LO)
+    tf = np.empty((2, N_MOTORS), dtype=np.uint8)
+    for r in range(2):
+        for c in range(N_MOTORS):
+            tf[r, c] = buf[_K_ST_TF[r, c]]
+    imu = np.empty(_K_IMU.shape[0])
+    for k in range(_K_IMU.shape[0]):
+        off = _K_IMU[k] * 2
+        v = np.int64(buf[off]) | (np.int64(buf[off + 1]) << 8)
+        if v >= 32768:
+            v -= 65536
+        imu[k] = np.float64(v) * _IMU_LSB[k]
+    return x, tf, imu
+
+
+@njit(_K_F8_2(_K_BYTES), cache=True, nogil=True)
+def _k_command_values(buf):  # type: ignore[no-untyped-def]
+    return _k_motor_values(buf, _K_CMD_WORD, _CMD_SHIFT, _CMD_MASK, _CMD_SPAN, _CMD_UMAX, _CMD_LO)
+
+
+@njit(types.boolean(_K_F8_2, types.uint8[::1]), cache=True, nogil=True)
+def _k_pack_command(x, out):  # type: ignore[no-untyped-def]
+    """The 12 MOTOR_CMD data words of x (5, 12) (:func:`_pack_linear`, shifted, OR-ed), stored
+    big-endian into records 1..12 of ``out``; False (nothing stored) if a value is not finite."""
+    rows, cols = x.shape
+    for r in range(rows):
+        for c in range(cols):
+            if not np.isfinite(x[r, c]):
+                return False
+    for c in range(cols):
+        w = _K_U64(0)
+        for r in range(rows):
+            lo, hi = _CMD_LO[r, c], _CMD_HI[r, c]
+            v = x[r, c]
+            v = v if v > lo else lo
+            v = v if v < hi else hi
+            w |= _K_U64(np.rint((v - lo) * _CMD_UMAX[r, c] / _CMD_SPAN[r, c])) << _CMD_SHIFT[r, c]
+        off = (1 + c) * RECORD_SIZE + 8
+        for b in range(8):
+            out[off + 7 - b] = np.uint8(w & _K_U64(0xFF))
+            w >>= _K_U64(8)
+    return True
+
+
+#: Header and 12 MOTOR_CMD records of a command with zero seq, ack and data (encode_command fills them).
+_CMD_BODY_TEMPLATE = np.frombuffer(
+    _REC_U32X2.pack(CMD_HEADER_ID, DLC, 0, 0, 0, 0, 0) + _CMD_MOTOR_RECORDS.tobytes(), dtype=np.uint8
+).copy()
+_SEQ_ACK = struct.Struct("<II")
 
 
 # --- Encoder ----------------------------------------------------------------------------
@@ -343,7 +429,26 @@ def encode_command(cmd: Command) -> bytes:
     """Command → concatenated 16-byte records: CMD_HEADER, MOTOR_CMD 0..11, CRC (224 bytes).
 
     Values outside a field's range are clamped to it; NaN/inf or a wrong shape raise WireError.
+    One compiled call packs the motor records (:func:`_k_pack_command`); a
+    command it refuses goes through :func:`_encode_command_numpy`, which names the bad field.
     """
+    seq = _u32("seq", cmd.seq)
+    ack = _u32("ack", cmd.ack)
+    try:
+        x = np.array((cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff), dtype=np.float64)
+    except (ValueError, TypeError):
+        x = None
+    if x is not None and x.shape == (len(_CMD_FIELDS), N_MOTORS):
+        out = _CMD_BODY_TEMPLATE.copy()
+        if _k_pack_command(x, out):
+            _SEQ_ACK.pack_into(out, 8, seq, ack)
+            body = out.tobytes()
+            return body + _REC_U32X2.pack(CRC_ID, DLC, 0, 0, 0, zlib.crc32(body), _N_CMD - 1)
+    return _encode_command_numpy(cmd)
+
+
+def _encode_command_numpy(cmd: Command) -> bytes:
+    """:func:`encode_command` in numpy (the reference of the compiled path; it names a bad field)."""
     seq = _u32("seq", cmd.seq)
     ack = _u32("ack", cmd.ack)
     x = _stack(_CMD_FIELDS, (cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff), N_MOTORS)
@@ -489,11 +594,19 @@ def _motor_values(
     return ((words >> shift) & mask).astype(np.float64) * span / umax + lo
 
 
+def _decode_state_values(p: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The numpy reference of :func:`_k_state_values` (tests compare the two)."""
+    x = _motor_values(p, _ST_WORD_INDEX, _ST_SHIFT, _ST_MASK, _ST_SPAN, _ST_UMAX, _ST_LO)
+    temp_flags = np.frombuffer(p, dtype=np.uint8).take(_ST_TEMP_FLAGS_INDEX)
+    imu = np.frombuffer(p, dtype="<i2").take(_IMU_I16_INDEX) * _IMU_LSB
+    return x, temp_flags, imu
+
+
 def decode_command(payload: bytes) -> Command:
     """Records → Command (values quantised as on the wire). Raises DecodeError."""
     p = _canonical(payload, _CMD_HEADS_STRUCT, _CMD_HEADS_TUPLE, _CMD_IDS, CMD_HEADER_ID)
     seq, ack = _HDR_DATA.unpack_from(p)
-    x = _motor_values(p, _CMD_WORD_INDEX, _CMD_SHIFT, _CMD_MASK, _CMD_SPAN, _CMD_UMAX, _CMD_LO)
+    x = _k_command_values(np.frombuffer(p, dtype=np.uint8))  # compiled _motor_values
     return Command(seq=seq, ack=ack, p_des=x[0], v_des=x[1], kp=x[2], kd=x[3], t_ff=x[4])
 
 
@@ -524,9 +637,8 @@ def decode_state(payload: bytes) -> State:
         )
     if norm > QUAT_NORM_MAX:
         raise DecodeError("malformed", f"quaternion norm {norm:.4f}; allowed <= {QUAT_NORM_MAX}")
-    x = _motor_values(p, _ST_WORD_INDEX, _ST_SHIFT, _ST_MASK, _ST_SPAN, _ST_UMAX, _ST_LO)
-    temp_flags = np.frombuffer(p, dtype=np.uint8).take(_ST_TEMP_FLAGS_INDEX)
-    imu = np.frombuffer(p, dtype="<i2").take(_IMU_I16_INDEX) * _IMU_LSB
+    # One compiled call (_k_state_values) reads what _decode_state_values reads with numpy.
+    x, temp_flags, imu = _k_state_values(np.frombuffer(p, dtype=np.uint8))
     return State(
         seq=seq,
         tick=tick,
