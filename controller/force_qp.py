@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from numba import njit, types
 
 from controller.vbl import VblError
 from go2.constants import F_MAX, F_MIN, MU_DEFAULT, N_E, N_LEGS
@@ -103,6 +104,68 @@ def _constraint_matrix(mu: float) -> sp.csc_matrix:
     return A
 
 
+@njit(
+    types.void(types.float64[::1], types.float64[::1], types.float64[:, ::1], types.boolean[::1], types.float64,
+               types.float64, types.float64, types.float64, types.float64, types.float64[::1], types.float64[::1],
+               types.float64[::1], types.float64[::1]),
+    cache=True, nogil=True,
+)
+def _k_qp_vectors(g, prev, fr, stance, c, two_s, f_min, f_max, inf, q, lo, up, f_ref):  # type: ignore[no-untyped-def]
+    """q, l, u (and f_ref of all four feet, flat) of one tick's QP, compiled: the arithmetic of
+    :meth:`ForceQP.solve`'s former Python loop, value for value in the same order. A swing
+    foot's entries are zero (its rows pin δf = 0)."""
+    q[:] = 0.0
+    lo[:] = 0.0
+    up[:] = 0.0
+    f_ref[:] = 0.0
+    j = 0
+    for leg in range(4):
+        if not stance[leg]:
+            continue
+        r0 = _ROWS_PER_FOOT * leg
+        x0 = 3 * leg
+        fx, fy, fz = fr[j, 0], fr[j, 1], fr[j, 2]
+        f_ref[x0], f_ref[x0 + 1], f_ref[x0 + 2] = fx, fy, fz
+        for k in range(3):
+            q[x0 + k] = 2.0 * g[3 * j + k] - two_s * prev[x0 + k]
+        # Rows on δf: (δx − cδz) ≤ c fz − fx, (δx + cδz) ≥ −fx − c fz, same for y, δz in bounds.
+        lo[r0], up[r0] = -inf, c * fz - fx
+        lo[r0 + 1], up[r0 + 1] = -fx - c * fz, inf
+        lo[r0 + 2], up[r0 + 2] = -inf, c * fz - fy
+        lo[r0 + 3], up[r0 + 3] = -fy - c * fz, inf
+        lo[r0 + 4], up[r0 + 4] = f_min - fz, f_max - fz
+        j += 1
+
+
+@njit(
+    types.float64(types.float64[:, ::1], types.float64[:, ::1], types.float64[:, ::1], types.boolean[::1],
+                  types.float64, types.float64, types.float64),
+    cache=True, nogil=True,
+)
+def _k_clip(f_world, delta, f_ref, stance, c, f_lo, f_hi):  # type: ignore[no-untyped-def]
+    """Clip each stance foot's force onto the normal bounds and the pyramid, in place (δf with
+    it); the largest change [N]. Python's ``min``/``max`` semantics (the first of equal values)."""
+    correction = 0.0
+    for leg in range(4):
+        if not stance[leg]:
+            continue
+        fx, fy, fz = f_world[leg, 0], f_world[leg, 1], f_world[leg, 2]
+        gz = f_lo if f_lo > fz else fz  # max(fz, f_lo)
+        gz = f_hi if f_hi < gz else gz  # min(gz, f_hi)
+        lim = c * gz
+        nlim = -lim
+        gx = nlim if nlim > fx else fx
+        gx = lim if lim < gx else gx
+        gy = nlim if nlim > fy else fy
+        gy = lim if lim < gy else gy
+        if gx != fx or gy != fy or gz != fz:
+            correction = max(correction, abs(gx - fx), abs(gy - fy), abs(gz - fz))
+            f_world[leg, 0], f_world[leg, 1], f_world[leg, 2] = gx, gy, gz
+            for k in range(3):
+                delta[leg, k] = f_world[leg, k] - f_ref[leg, k]
+    return correction
+
+
 class _TickSolver:
     """The per-tick ``update(q, l, u)`` + ``solve()`` of one OSQP workspace.
 
@@ -152,6 +215,7 @@ class ForceQP:
         self._l = np.zeros(_N_ROWS)
         self._u = np.zeros(_N_ROWS)
         self._f_ref_all = np.zeros((N_LEGS, 3))
+        self._zero_x = np.zeros(_N_X)
         self._solver = osqp.OSQP()
         self._solver.setup(
             self._P_qp,
@@ -217,40 +281,15 @@ class ForceQP:
 
         cfg = self.cfg
         c = self._c
-        g = (B_stance.T @ (P @ e)).tolist()  # (3n,)
-        if delta_f_prev is None:
-            prev = [0.0] * _N_X
-        else:
-            prev = np.reshape(delta_f_prev, _N_X).tolist()
-        # Python floats, not numpy scalars: a tick's ~60 bound values cost ~25 µs less this way.
-        fr = np.asarray(f_ref_stance, dtype=float).tolist()
-        q = [0.0] * _N_X
-        lo = [0.0] * _N_ROWS  # a swing foot's rows: δf = 0
-        up = [0.0] * _N_ROWS
-        f_ref_l = [0.0] * _N_X
-        two_s = 2.0 * cfg.smoothing
-        j = 0
-        for leg, in_stance in enumerate(stance_b.tolist()):
-            if not in_stance:
-                continue
-            r0 = _ROWS_PER_FOOT * leg
-            x0 = 3 * leg
-            fx, fy, fz = fr[j]
-            f_ref_l[x0], f_ref_l[x0 + 1], f_ref_l[x0 + 2] = fx, fy, fz
-            for k in range(3):
-                q[x0 + k] = 2.0 * g[3 * j + k] - two_s * prev[x0 + k]
-            # Rows on δf: (δx − cδz) ≤ c fz − fx, (δx + cδz) ≥ −fx − c fz, same for y, δz in bounds.
-            lo[r0], up[r0] = -_INF, c * fz - fx
-            lo[r0 + 1], up[r0 + 1] = -fx - c * fz, _INF
-            lo[r0 + 2], up[r0 + 2] = -_INF, c * fz - fy
-            lo[r0 + 3], up[r0 + 3] = -fy - c * fz, _INF
-            lo[r0 + 4], up[r0 + 4] = cfg.f_min - fz, cfg.f_max - fz
-            j += 1
-        self._q[:] = q
-        self._l[:] = lo
-        self._u[:] = up
+        g = B_stance.T @ (P @ e)  # (3n,)
+        prev = self._zero_x if delta_f_prev is None else np.reshape(delta_f_prev, _N_X)
+        fr = f_ref_stance if f_ref_stance.dtype == np.float64 else np.asarray(f_ref_stance, dtype=float)
         f_ref = self._f_ref_all
-        f_ref.reshape(_N_X)[:] = f_ref_l
+        _k_qp_vectors(
+            np.ascontiguousarray(g), np.ascontiguousarray(prev, dtype=float), np.ascontiguousarray(fr),
+            np.ascontiguousarray(stance_b),
+            c, 2.0 * cfg.smoothing, cfg.f_min, cfg.f_max, _INF, self._q, self._l, self._u, f_ref.reshape(_N_X),
+        )
         x, status, iterations = self._tick_solver.update_solve(self._q, self._l, self._u)
         ok = status == "solved"
         if x is None or not np.all(np.isfinite(x)):
@@ -268,20 +307,7 @@ class ForceQP:
         # OSQP meets the constraints to eps_abs + eps_rel·|f| (≈ 3e-4 N at 300 N): clip the
         # stance forces onto the bounds and the pyramid so the legs never get a force outside
         # them; the correction is reported.
-        correction = 0.0
-        f_lo, f_hi = cfg.f_min, cfg.f_max
-        for leg in range(N_LEGS):
-            if not stance_b[leg]:
-                continue
-            fx, fy, fz = f_world[leg].tolist()
-            gz = min(max(fz, f_lo), f_hi)
-            lim = c * gz
-            gx = min(max(fx, -lim), lim)
-            gy = min(max(fy, -lim), lim)
-            if gx != fx or gy != fy or gz != fz:
-                correction = max(correction, abs(gx - fx), abs(gy - fy), abs(gz - fz))
-                f_world[leg] = (gx, gy, gz)
-                delta[leg] = f_world[leg] - f_ref[leg]
+        correction = _k_clip(f_world, delta, f_ref, np.ascontiguousarray(stance_b), c, cfg.f_min, cfg.f_max)
         return QPResult(
             delta_f=delta,
             f_world=f_world,
