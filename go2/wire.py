@@ -355,6 +355,60 @@ def _k_pack_command(x, out):  # type: ignore[no-untyped-def]
     return True
 
 
+@njit(types.boolean(_K_F8_2, types.Array(types.int64, 1, "A"), types.float64[::1], types.uint8[::1]),
+      cache=True, nogil=True)
+def _k_pack_state(x, flags, imu, out):  # type: ignore[no-untyped-def]
+    """encode_state's records 1..16 of x (4, 12) (q, dq, tau, temperature), flags (12,) and the
+    IMU/foot values (14,) into ``out`` (:func:`_pack_linear` and the i16 clamp, value for value);
+    False (nothing stored) if a value is not finite or a flag has a reserved bit."""
+    rows, cols = x.shape
+    for r in range(rows):
+        for c in range(cols):
+            if not np.isfinite(x[r, c]):
+                return False
+    for k in range(imu.shape[0]):
+        if not np.isfinite(imu[k]):
+            return False
+    for c in range(cols):
+        if flags[c] < 0 or flags[c] & ~FLAGS_MASK:
+            return False
+    for c in range(cols):
+        w = _K_U64(0)
+        for r in range(rows):
+            lo, hi = _ST_ENC_LO[r, c], _ST_ENC_HI[r, c]
+            v = x[r, c]
+            v = v if v > lo else lo
+            v = v if v < hi else hi
+            w |= _K_U64(np.rint((v - lo) * _ST_ENC_UMAX[r, c] / _ST_ENC_SPAN[r, c])) << _ST_ENC_SHIFT[r, c]
+        w = w | _ST_INDEX_WORD[c] | _K_U64(flags[c])
+        off = (1 + c) * RECORD_SIZE + 8
+        for b in range(8):
+            out[off + 7 - b] = np.uint8(w & _K_U64(0xFF))
+            w >>= _K_U64(8)
+    k = 0
+    for r, n in enumerate((4, 3, 3, 4)):
+        for c in range(n):
+            v = np.rint(imu[k] / _IMU_LSB[k])
+            v = v if v > _IMU_RAW_MIN[k] else _IMU_RAW_MIN[k]
+            v = v if v < _IMU_RAW_MAX[k] else _IMU_RAW_MAX[k]
+            u = np.int64(v) & 0xFFFF
+            off = (13 + r) * RECORD_SIZE + 8 + 2 * c
+            out[off] = np.uint8(u & 0xFF)
+            out[off + 1] = np.uint8(u >> 8)
+            k += 1
+    return True
+
+
+#: Header, 12 MOTOR_STATE and 4 IMU/foot records of a state with zero seq, tick and data.
+_ST_BODY_TEMPLATE = np.frombuffer(
+    _REC_U32X2.pack(STATE_HEADER_ID, DLC, 0, 0, 0, 0, 0)
+    + _ST_MOTOR_RECORDS.tobytes()
+    + _IMU_TAIL.pack(
+        IMU_QUAT_ID, DLC, 0, 0, 0, 0, 0, 0, 0, IMU_GYRO_ID, DLC, 0, 0, 0, 0, 0, 0, 0,
+        IMU_ACC_ID, DLC, 0, 0, 0, 0, 0, 0, 0, FOOT_FORCE_ID, DLC, 0, 0, 0, 0, 0, 0, 0,
+    ),
+    dtype=np.uint8,
+).copy()
 #: Header and 12 MOTOR_CMD records of a command with zero seq, ack and data (encode_command fills them).
 _CMD_BODY_TEMPLATE = np.frombuffer(
     _REC_U32X2.pack(CMD_HEADER_ID, DLC, 0, 0, 0, 0, 0) + _CMD_MOTOR_RECORDS.tobytes(), dtype=np.uint8
@@ -467,6 +521,34 @@ def encode_state(st: State) -> bytes:
     0..255 °C; flags must be integers using only bits 0..2. NaN/inf, a wrong shape or bad flags
     raise WireError.
     """
+    seq = _u32("seq", st.seq)
+    tick = _u32("tick", st.tick)
+    try:
+        x = np.array((st.q, st.dq, st.tau, st.temperature), dtype=np.float64)
+        imu = np.concatenate((st.quat, st.gyro, st.acc, st.foot_force), dtype=np.float64)
+        flags = np.asarray(st.flags)
+    except (ValueError, TypeError):
+        x = None
+    if (
+        x is not None
+        and x.shape == (len(_ST_FLOAT_FIELDS), N_MOTORS)
+        and imu.shape == (len(_IMU_LSB),)
+        and flags.shape == (N_MOTORS,)
+        and (np.issubdtype(flags.dtype, np.integer) or flags.dtype == bool)
+        and np.shape(st.quat) == (4,)
+        and np.shape(st.gyro) == (3,)
+        and np.shape(st.acc) == (3,)
+    ):
+        out = _ST_BODY_TEMPLATE.copy()
+        if _k_pack_state(x, flags.astype(np.int64), imu, out):  # compiled; refused: the numpy path names why
+            _SEQ_ACK.pack_into(out, 8, seq, tick)
+            body = out.tobytes()
+            return body + _REC_U32X2.pack(CRC_ID, DLC, 0, 0, 0, zlib.crc32(body), _N_STATE - 1)
+    return _encode_state_numpy(st)
+
+
+def _encode_state_numpy(st: State) -> bytes:
+    """:func:`encode_state` in numpy (the reference of the compiled path; it names a bad field)."""
     seq = _u32("seq", st.seq)
     tick = _u32("tick", st.tick)
     x = _stack(_ST_FLOAT_FIELDS, (st.q, st.dq, st.tau, st.temperature), N_MOTORS)

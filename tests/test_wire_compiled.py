@@ -73,3 +73,33 @@ def test_non_finite_command_is_refused_with_the_numpy_paths_message(bad: float) 
     cmd.kd[7] = bad
     with pytest.raises(wire.WireError, match=r"kd\[7\]: .* is not finite"):
         wire.encode_command(cmd)
+
+
+def test_encode_state_compiled_equals_numpy_bytes() -> None:
+    from go2.wire import _encode_state_numpy
+
+    rng = np.random.default_rng(3)
+    for k in range(2000):
+        st = wire.State(
+            seq=k, tick=5 * k, q=rng.uniform(-15, 15, 12), dq=rng.uniform(-60, 60, 12), tau=rng.uniform(-60, 60, 12),
+            temperature=rng.uniform(-20, 300, 12), flags=rng.integers(0, 8, 12).astype(np.uint8),
+            quat=rng.uniform(-1.2, 1.2, 4), gyro=rng.uniform(-2000, 2000, 3), acc=rng.uniform(-400, 400, 3),
+            foot_force=rng.uniform(-100, 3000, 4),
+        )
+        st.q[0], st.dq[1] = -0.0, 0.5 * wire.QUAT_LSB  # a signed zero; a value on a rounding midpoint
+        st.quat[1] = 0.5 * wire.QUAT_LSB  # an i16 rounding midpoint
+        assert wire.encode_state(st) == _encode_state_numpy(st), k
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [("tau", float("nan"), r"tau\[4\]: .* is not finite"), ("acc", float("inf"), r"acc\[1\]: .* is not finite"),
+     ("flags", 9, r"flags\[4\]: 9 is not allowed")],
+)
+def test_bad_state_is_refused_with_the_numpy_paths_message(field: str, value: float, match: str) -> None:
+    rng = np.random.default_rng(4)
+    st = wire.State(0, 0, rng.normal(size=12), rng.normal(size=12), rng.normal(size=12), np.full(12, 30.0),
+                    np.zeros(12, dtype=np.uint8), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), np.zeros(4))
+    getattr(st, field)[4 if field != "acc" else 1] = value
+    with pytest.raises(wire.WireError, match=match):
+        wire.encode_state(st)
