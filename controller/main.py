@@ -21,6 +21,7 @@ import numpy as np
 
 from go2 import wire
 from go2.constants import TICK_UNIT_S
+from go2.logwriter import LogWriter
 from go2.mcaplog import log_array as _arr
 from go2.procinfo import StopOnSignals, peak_rss_mb, precise_timers, prompt_threads, quiet_gc, report_io_threads
 from go2.scenario import Scenario, scenario_to_dict
@@ -29,7 +30,6 @@ from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkC
 from .collect import CollectConfig
 from .core import Controller, ControllerConfig, JointCommand, Mode
 from .faults import FaultRules, FaultRulesConfig
-from .logwriter import LogWriter
 from .ticklog import TickPacker
 
 
@@ -154,9 +154,9 @@ def run_controller(opts: ControllerOptions) -> dict:
         if opts.collect is not None:
             metadata["collect_pair"] = opts.collect.pair
             metadata["collect"] = json.dumps(opts.collect.to_dict())
-        # The log is written by another process (controller.logwriter): each tick hands it one frame
+        # The log is written by another process (go2.logwriter): each tick hands it one frame
         # of raw bytes, once its command is out; encoding, compressing and writing run there.
-        log = LogWriter(Path(opts.out_dir) / "run.mcap", metadata=metadata)
+        log = LogWriter(Path(opts.out_dir) / "run.mcap", metadata=metadata, unpack="controller.ticklog:unpack")
         packer = TickPacker()
     link = _ArrivalClockLink(opts.link)
     rx_link = (

@@ -4,7 +4,7 @@ The control loop hands each tick over as one frame of raw bytes (:meth:`TickPack
 received state's and the sent command's wire bytes, one fixed float64 block of the tick's numbers
 (estimate, CoM model, reference, e, δf, f, the command's values, the tick's timing) and a short
 list of the tick's other records (mode, QP status, the rare events). A separate writer process
-(:mod:`controller.logwriter`) turns each frame back into exactly the records the in-process log
+(:mod:`go2.logwriter`) turns each frame back into exactly the records the in-process log
 wrote (:func:`unpack`: same topics, same order, same JSON bytes), encodes them, compresses and
 writes the MCAP file. Building JSON, compressing and writing thus never run on the control core.
 """

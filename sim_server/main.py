@@ -23,7 +23,7 @@ import orjson
 
 from go2 import wire
 from go2.constants import CONTROL_DT
-from go2.mcaplog import McapLog
+from go2.logwriter import LogWriter, records_frame
 from go2.procinfo import (
     StopOnSignals,
     peak_rss_mb,
@@ -74,6 +74,7 @@ class SimResult:
     io_threads: dict = field(default_factory=dict)  # IoThreads.to_dict() once a controller spoke
     physics_us: list[float] = field(default_factory=list)  # [µs wall] each tick's 10 physics steps
     process_cpu_s: float = 0.0  # the whole process's CPU time (all threads) over the run's loop [s]
+    log_writer: dict = field(default_factory=dict)  # the truth log's writer process (LogWriter.close)
 
     def _physics_pct(self, p: float) -> float | None:
         return float(np.percentile(self.physics_us, p)) if self.physics_us else None
@@ -98,6 +99,7 @@ class SimResult:
             # loop, and per tick: what the simulator costs the host besides its physics.
             "process_cpu_s": self.process_cpu_s,
             "process_cpu_us_per_tick": self.process_cpu_s / self.ticks * 1e6 if self.ticks else None,
+            "log_writer": self.log_writer,
         }
 
 
@@ -114,7 +116,8 @@ def run_sim(opts: SimOptions) -> SimResult:
     stop = StopOnSignals()
     truth_log = None
     if opts.out_dir is not None:
-        truth_log = McapLog(
+        # Written by another process (go2.logwriter): a tick's truth goes there as one frame.
+        truth_log = LogWriter(
             Path(opts.out_dir) / "truth.mcap",
             metadata={"scenario": json.dumps(scenario_to_dict(sc)), "clock": opts.clock},
         )
@@ -132,6 +135,7 @@ def run_sim(opts: SimOptions) -> SimResult:
         def publish(state: wire.State, payload: bytes | None = None) -> None:
             nonlocal last_footholds_t, last_footholds_n
             t = sim.t
+            recs = []
             # Footholds first, on the state's priority: Zenoh keeps their order, so the controller
             # sees a peg that appeared at this tick together with this tick's state (a lockstep run
             # is then repeatable tick for tick, footholds included).
@@ -140,12 +144,13 @@ def run_sim(opts: SimOptions) -> SimResult:
                 fh = sim.footholds()
                 link.publish_footholds(json.dumps(fh).encode())
                 if truth_log is not None and n_vis != last_footholds_n:
-                    truth_log.write("/terrain/footholds", t, fh)
+                    recs.append(("/terrain/footholds", fh))
                 last_footholds_t, last_footholds_n = t, n_vis
             link.send_state(payload if payload is not None else wire.encode_state(state))
             truth = sim.truth()
             if truth_log is not None:
-                truth_log.write("/sim/truth", t, truth)
+                recs.append(("/sim/truth", truth))
+                truth_log.send(records_frame(t, recs))
             if opts.publish_truth:
                 # orjson: the same JSON values as json.dumps (shortest round-trip floats), compact,
                 # ~10x faster; NaN/inf as null, as in truth.mcap.
@@ -199,8 +204,7 @@ def run_sim(opts: SimOptions) -> SimResult:
         wall = time.monotonic() - wall0
         cpu_s = time.process_time() - cpu0
         link.close()
-        if truth_log is not None:
-            truth_log.close()
+        truth_log_info = truth_log.close() if truth_log is not None else None
         stop.restore()
     c = sim.counters
     result = SimResult(
@@ -222,6 +226,7 @@ def run_sim(opts: SimOptions) -> SimResult:
         io_threads=io_threads,
         physics_us=physics_us,
         process_cpu_s=cpu_s,
+        log_writer=truth_log_info or {},
     )
     if opts.out_dir is not None:
         (Path(opts.out_dir) / "sim_summary.json").write_text(json.dumps(result.to_dict(), indent=2))

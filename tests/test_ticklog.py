@@ -14,10 +14,10 @@ import numpy as np
 import orjson
 
 from controller.core import Controller, ControllerConfig
-from controller.logwriter import LogWriter
 from controller.main import SHIPPED_MODELS_DIR, _tick_records
 from controller.ticklog import TickPacker, unpack
 from go2 import wire
+from go2.logwriter import LogWriter
 from go2.mcaplog import encode_message, read_messages, read_metadata
 from go2.scenario import load_scenario
 from sim_server.sim import Go2Sim
@@ -81,11 +81,19 @@ def _frames(n: int) -> list[bytes]:
 
 def test_writer_killed_leaves_a_readable_log_and_control_goes_on(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
-    w = LogWriter(path, {"policy": "stand"})
+    w = LogWriter(path, {"policy": "stand"}, unpack="controller.ticklog:unpack")
     frames = _frames(1500)
     for f in frames[:1000]:
         w.send(f)
-    time.sleep(1.5)  # the writer stores them (flushes every 0.5 s of log time: 2 s here)
+    # Wait (no fixed time: the host may be loaded) until the writer has flushed some ticks.
+    seen, deadline = 0, time.monotonic() + 120
+    while seen < 500 and time.monotonic() < deadline:
+        time.sleep(0.2)
+        try:
+            seen = sum(1 for _ in read_messages(path, ["/mode"]))
+        except Exception:  # noqa: BLE001 (a header not yet on disk)
+            seen = 0
+    assert seen >= 500, seen
     os.kill(w.proc.pid, signal.SIGKILL)
     time.sleep(0.3)  # gone: its pipe has no reader any more
     for f in frames[1000:]:  # never raises: frames after the writer's death are counted as lost
@@ -94,16 +102,16 @@ def test_writer_killed_leaves_a_readable_log_and_control_goes_on(tmp_path: Path)
     assert info["exit_code"] == -signal.SIGKILL and info["frames_lost"] >= 1 and "stopped" in info["error"]
     ks = [m["k"] for _tp, _t, m in read_messages(path, ["/mode"])]
     assert read_metadata(path)["policy"] == "stand"
-    # Readable to its last flush: every tick up to at least 1.5 s of log time, in order.
-    assert ks == list(range(len(ks))) and len(ks) >= 750, len(ks)
+    # Readable to its last flush, at least what was readable before the kill, in order.
+    assert ks == list(range(len(ks))) and len(ks) >= seen, (len(ks), seen)
 
 
 _CHILD = """
 import sys, time
 sys.path.insert(0, {tests!r})
 from test_ticklog import _frames
-from controller.logwriter import LogWriter
-w = LogWriter({path!r}, {{"policy": "stand"}})
+from go2.logwriter import LogWriter
+w = LogWriter({path!r}, {{"policy": "stand"}}, unpack="controller.ticklog:unpack")
 for f in _frames(700):
     w.send(f)
 print(w.proc.pid, flush=True)
