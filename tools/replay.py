@@ -10,6 +10,7 @@ reproduce the logged commands exactly (the controller is deterministic); with an
 from __future__ import annotations
 
 import base64
+import gc
 import json
 import time
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ import numpy as np
 
 from go2 import wire
 from go2.mcaplog import LogError, read_messages, read_metadata
+from go2.procinfo import quiet_gc
 from go2.scenario import ScenarioError, scenario_from_dict
 
 FIELDS = ("p_des", "v_des", "kp", "kd", "t_ff")
@@ -93,6 +95,18 @@ def replay(
     from controller.main import SHIPPED_MODELS_DIR
 
     ctrl = Controller(ControllerConfig.for_scenario(sc, use, models_dir=models_dir or SHIPPED_MODELS_DIR))
+    # The garbage collector as the controller process sets it before its loop (go2.procinfo.quiet_gc),
+    # for this replay only: the timing is that of the controller's own path.
+    gc_threshold = gc.get_threshold()
+    quiet_gc()
+    try:
+        return _replay_loop(ctrl, log_path, use, logged_policy, max_ticks)
+    finally:
+        gc.unfreeze()
+        gc.set_threshold(*gc_threshold)
+
+
+def _replay_loop(ctrl, log_path: str | Path, use: str, logged_policy: str, max_ticks: int | None) -> ReplayResult:  # type: ignore[no-untyped-def]
     step_s: list[float] = []
     cpu_ns: list[int] = []
     modes: list[str] = []
