@@ -313,7 +313,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         "selector": list(ctrl.selector_log),
         "peak_rss_mb": peak_rss_mb(),
         # CPU time of the whole process (control, log, Zenoh's threads) from the first state to the
-        # last command, and per tick.
+        # last command, and per tick; the log writer's own process is not in it (log_writer.cpu_s).
         "process_cpu_s": cpu_end - (cpu_first if cpu_first is not None else cpu_start),
         "process_cpu_us_per_tick": (cpu_end - (cpu_first or cpu_start)) / ticks * 1e6 if ticks else None,
     }

@@ -201,6 +201,12 @@ def bench_stack(cfg: BenchConfig, policies: list[str], tmp: Path) -> dict[str, A
         out["sim_rss_mb"] = max(out.get("sim_rss_mb", 0.0), r["sim"].get("peak_rss_mb", 0.0))
         out[f"controller_cpu_us_per_tick_{pol}"] = r["ctl"]["process_cpu_us_per_tick"]
         out[f"sim_cpu_us_per_tick_{pol}"] = r["sim"]["process_cpu_us_per_tick"]
+        # The log writer processes (the controller's run.mcap, the simulator's truth.mcap), apart.
+        for who, summ in (("controller", r["ctl"]), ("sim", r["sim"])):
+            lw = summ.get("log_writer") or {}
+            ticks = summ.get("ticks") or 0
+            if lw.get("cpu_s") is not None and ticks:
+                out[f"{who}_log_writer_cpu_us_per_tick_{pol}"] = lw["cpu_s"] / ticks * 1e6
         out[f"_stack_lockstep_{pol}"] = {
             "how": f"`ultraslow run --scenario balance --policy {pol}` (one diagonal, {cfg.stack_hold_s} s hold) in "
             "lockstep over Zenoh, two OS processes; rtf = simulated s / sim-process wall s; latency = state "
@@ -217,7 +223,9 @@ def bench_stack(cfg: BenchConfig, policies: list[str], tmp: Path) -> dict[str, A
         out["sim_cpu_us_per_tick"] = out[f"sim_cpu_us_per_tick_{last}"]
         out["_process_cpu"] = {
             "how": f"the lockstep {last} run above, logs on: each process's CPU time (all its threads; "
-            "time.process_time) from its first state/command to its last, divided by its ticks",
+            "time.process_time) from its first state/command to its last, divided by its ticks; the log "
+            "writer processes apart: "
+            + ", ".join(f"{k} {v:.0f}" for k, v in out.items() if "_log_writer_cpu_us_per_tick_" in k),
             "target": "controller <= 600, simulator <= 1000",
         }
     return out
