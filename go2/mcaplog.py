@@ -470,3 +470,38 @@ def read_topics(path: str | Path, topics: Iterable[str]) -> dict[str, list[tuple
     for topic, t, obj in read_messages(path, wanted):
         out[topic].append((t, obj))
     return out
+
+
+def is_cut(path: str | Path) -> bool:
+    """True when a log was cut short (its writer was killed before it closed the file): no closing
+    magic. Such a file reads with :func:`read_messages` up to its last flush, but the mcap
+    library's seeking reader (``mcap.reader.make_reader(f).iter_messages()``) finds no summary in
+    it; :func:`recover` rewrites it as a closed file that every MCAP reader opens."""
+    p = Path(path)
+    if not p.is_file():
+        raise LogError(f"log {str(p)!r}: no such file")
+    with open(p, "rb") as f:
+        return not _finished(f, os.fstat(f.fileno()).st_size)
+
+
+def recover(path: str | Path) -> int:
+    """Rewrite a cut log in place as a closed MCAP file (summary, indexes, closing magic) holding
+    every message up to the last one written whole; returns how many. The messages are read with
+    :func:`read_messages` and written again by :class:`McapLog` (same topics, log times, metadata
+    and schemas, as the writer would have made them). A log that is not cut is left alone (returns
+    its message count). Damage in the middle raises :class:`LogError` as :func:`read_messages`
+    does, and the file is then left as it was."""
+    p = Path(path)
+    msgs = list(read_messages(p))  # raises LogError on damage, before anything changes
+    if not is_cut(p):
+        return len(msgs)
+    tmp = p.with_name(p.name + ".recovering")
+    try:
+        with McapLog(tmp, metadata=read_metadata(p) or None, flush_every_s=3600.0) as log:
+            for topic, t_s, obj in msgs:
+                log.write(topic, t_s, obj)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, p)
+    return len(msgs)

@@ -357,11 +357,15 @@ class Push:
 
 @dataclass(frozen=True)
 class Faults:
-    """Transport faults the simulator injects on its frames.
+    """Transport faults the simulator injects on the commands it receives (go2.transport.FaultInjector).
 
-    drop_rate, corrupt_rate: probabilities per frame [-]; latency_ms, jitter_ms: added delay
-    and its spread [ms]; outage_ms: a silence of that length starting at outage_at_s [s]
-    (``None``: no outage).
+    drop_rate: probability that a whole command message (all of its CAN frames) is lost [-];
+    corrupt_rate: probability that one bit of a command message is flipped (the CRC then drops
+    it) [-]; latency_ms, jitter_ms: added delay and its uniform ± spread [ms, simulated time in
+    lockstep]; outage_ms: every command arriving in a window of that length starting at
+    outage_at_s [s] is lost (``None``: no outage). In lockstep a lost or delayed command costs
+    the robot what it would cost on hardware (the motors keep the previous setpoint, the
+    watchdog damps after 20 ms without a valid one) and no wall time.
     """
 
     drop_rate: float = 0.0

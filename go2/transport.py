@@ -33,6 +33,7 @@ import math
 import os
 import queue
 import random
+import re
 import socket
 import struct
 import subprocess
@@ -74,6 +75,7 @@ __all__ = [
     "config_to_json",
     "join_record",
     "measure_rtt",
+    "raw_command_ack",
     "resolve_can_interface",
     "split_records",
     "udp_multicast_port",
@@ -214,10 +216,17 @@ class KeyExprs:
 # ==========================================================================================
 
 
+_RUST_LOCATION = re.compile(r"\s+at /\S+?\.rs:\d+\.?")
+
+
 def _one_line(exc: BaseException) -> str:
+    """The first line of an exception's text without the Rust source locations Zenoh appends."""
     text = str(exc).strip().splitlines()
     first = text[0] if text else type(exc).__name__
-    return first.split("  at /")[0].strip()  # zenoh appends the Rust source location
+    first = _RUST_LOCATION.sub("", first).strip()
+    if "Address already in use" in first:
+        first += " (another process, such as a second `ultraslow sim`, listens there: pick another --endpoint)"
+    return first
 
 
 def _zenoh_config(cfg: LinkConfig, role: Literal["sim", "client"]) -> zenoh.Config:
@@ -1082,12 +1091,31 @@ class FaultInjector:
         return len(self._held)
 
 
+def raw_command_ack(payload: bytes) -> int | None:
+    """The ack word of a payload whose first record is a command header, else None.
+
+    Read from the bytes as they arrived, before any injected fault: the simulator's lockstep
+    clock uses it to know that the answer to a state has reached the link (and then been
+    dropped, corrupted or delayed by :class:`FaultInjector`), so that an injected loss costs the
+    robot a tick and not a wall-clock timeout. It is never used to accept a command."""
+    if len(payload) < RECORD_SIZE:
+        return None
+    can_id, _dlc, _pad, _res0, _len8, data = _RECORD.unpack_from(payload, 0)
+    if can_id != CAN_ID_CMD_HEADER:
+        return None
+    return int(struct.unpack_from("<I", data, 4)[0])
+
+
 class FaultyLink:
     """Wraps a link's receive side with :class:`FaultInjector`; everything else passes through.
 
     clock: time base [s] for arrival and release (simulated time in lockstep, ``time.monotonic``
     in realtime). ``timeout_s`` of the receive calls is wall time. With a simulated clock a
     delayed message is released only once simulated time passes its release time.
+
+    Whatever the injector does with a message, its arrival is recorded: ``arrivals`` counts
+    them, ``last_arrival_wall`` is the ``time.monotonic()`` of the newest and ``max_raw_ack`` the
+    largest ack of a command header as it arrived (:func:`raw_command_ack`; -1 before any).
     """
 
     _POLL_S = 0.0005  # [s] wall: how often held messages are rechecked while waiting
@@ -1101,6 +1129,31 @@ class FaultyLink:
         self.cfg = cfg
         self.clock = clock
         self.injector = FaultInjector(cfg)
+        self.arrivals = 0
+        self.last_arrival_wall = time.monotonic()
+        self.max_raw_ack = -1
+
+    def _admit(self, payload: bytes) -> None:
+        self.arrivals += 1
+        self.last_arrival_wall = time.monotonic()
+        ack = raw_command_ack(payload)
+        if ack is not None and ack > self.max_raw_ack:
+            self.max_raw_ack = ack
+        self.injector.admit(payload, self.clock())
+
+    def answered(self, seq: int) -> bool:
+        """A command answering state ``seq`` (or a later one) has reached the link, whatever the
+        injected faults then did with it."""
+        return self.max_raw_ack >= seq
+
+    def wait_arrival(self, timeout_s: float) -> bool:
+        """Block up to ``timeout_s`` [s wall] for one message to reach the link and admit it to the
+        injector (it is released by :meth:`drain` once due); True if one came."""
+        got = self.link._recv(_check_timeout(timeout_s))
+        if got is None:
+            return False
+        self._admit(got)
+        return True
 
     @property
     def counters(self) -> dict[str, int]:
@@ -1109,7 +1162,7 @@ class FaultyLink:
 
     def _admit_all(self, payloads: list[bytes]) -> None:
         for p in payloads:
-            self.injector.admit(p, self.clock())
+            self._admit(p)
 
     def recv(self, timeout_s: float) -> bytes | None:
         """Next released message, or None after timeout_s [s] of wall time."""
@@ -1125,7 +1178,7 @@ class FaultyLink:
             wait = min(remaining, self._POLL_S) if self.injector.n_held else remaining
             got = self.link._recv(wait)
             if got is not None:
-                self.injector.admit(got, self.clock())
+                self._admit(got)
 
     def drain(self) -> list[bytes]:
         """Every released message pending, oldest first; never blocks."""

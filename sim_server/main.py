@@ -1,13 +1,24 @@
 """The simulator process: clock, transport and logs around :class:`sim_server.sim.Go2Sim`.
 
-``lockstep``: after publishing state k, wait for a command with ack = k, then advance 2 ms;
-until the first command arrives, republish the first state every 100 ms of wall time. A
-command that does not come within ``lockstep_timeout_s`` (wall) lets the simulator go on,
-and after 20 ms of simulated time without a valid command the watchdog damps the motors.
+``lockstep``: after publishing state k, wait until the command that answers it (ack = k)
+reaches the link, apply the commands due by now, then advance 2 ms; until the first command
+arrives, republish the first state every 100 ms of wall time. Injected faults act in simulated
+time: a command the fault injector drops or corrupts ends the wait at once (the motors keep the
+previous setpoint), a delayed one is applied at the tick its delay ends, so a faulty run costs
+the robot what the faults cost and no wall time. A command that does not come within
+``lockstep_timeout_s`` (wall) lets the simulator go on; after 20 ms of simulated time without a
+valid command the watchdog damps the motors.
 ``realtime``: advance at real-time factor 1 with the newest valid command, whatever its ack
 (the simulator waits for the first command before it starts, as in lockstep). Timed as the
 robot is: each state goes out at its own wall time and the command that answers it is applied
 at the next tick (see :func:`_realtime_loop`).
+
+Lockstep: when nothing at all has come from the controller for ``controller_lost_s`` of wall
+time, the controller is lost: the simulator runs a last ``LOST_TAIL_S`` of simulated time
+without waiting (the watchdog damps the motors, as on the robot), stops with the stop reason
+``controller_lost`` and records when (``controller_lost_at_s``: simulated time of the last valid
+command). Realtime runs on with the motors damped, as the robot does, so a restarted
+controller can take over (:class:`go2.wire.Receiver` says when it may).
 """
 
 from __future__ import annotations
@@ -33,7 +44,7 @@ from go2.procinfo import (
     report_io_threads,
 )
 from go2.scenario import Scenario, scenario_to_dict
-from go2.transport import FaultConfig, FaultyLink, LinkConfig, SimLink, fault_config_for
+from go2.transport import FaultConfig, FaultInjector, FaultyLink, LinkConfig, SimLink, fault_config_for
 from sim_server.sim import Go2Sim
 
 FIRST_STATE_REPEAT_S = 0.1
@@ -48,6 +59,9 @@ REALTIME_YIELD_S = 2e-4
 #: with :func:`precise_timers`); the spin gives the GIL away on every turn.
 REALTIME_SPIN_S = 2e-4
 REALTIME_SPIN_PRECISE_S = 1e-4
+#: [s simulated] after the controller is lost, the simulator runs on this long without waiting:
+#: the watchdog (20 ms) damps the motors and the logs show it.
+LOST_TAIL_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -59,6 +73,11 @@ class SimOptions:
     out_dir: Path | None = None  # truth.mcap and sim_summary.json go here
     lockstep_timeout_s: float = 0.25  # [s wall] wait for the answering command
     connect_timeout_s: float = 60.0  # [s wall] wait for the first command, then give up
+    controller_lost_s: float = 1.0  # [s wall] lockstep: nothing from the controller this long: it is lost
+    #: lockstep: the simulator also injects the scenario's faults on the states it sends (seeded as
+    #: the controller's receive side would be; run that controller with faults_on_receive off), so
+    #: it knows which states the controller gets and waits for the answer to those only.
+    state_faults: bool = False
     publish_truth: bool = True
 
 
@@ -70,7 +89,8 @@ class SimResult:
     counters: dict
     drops: dict[str, int]
     injected: dict[str, int]
-    reason: str  # why it stopped: duration | signal | no_controller
+    reason: str  # why it stopped: duration | signal | no_controller | controller_lost
+    controller_lost_at_s: float | None = None  # [s simulated] last command before the controller was lost
     io_threads: dict = field(default_factory=dict)  # IoThreads.to_dict() once a controller spoke
     physics_us: list[float] = field(default_factory=list)  # [µs wall] each tick's 10 physics steps
 
@@ -87,6 +107,7 @@ class SimResult:
             "frames_dropped": self.drops,
             "faults_injected": self.injected,
             "stop_reason": self.reason,
+            "controller_lost_at_s": self.controller_lost_at_s,
             "peak_rss_mb": peak_rss_mb(),
             "io_threads": self.io_threads,
             # Wall time of a tick's physics alone (Go2Sim.step_tick): how much of the 2 ms period
@@ -119,9 +140,31 @@ def run_sim(opts: SimOptions) -> SimResult:
     io_threads: dict = {}
     physics_us: list[float] = []
     faulty = FaultyLink(link, _fault_config(sc), clock=lambda: sim.t)
+    lost_at: float | None = None
+    # States the controller will get: all of them, or with state_faults those the injector delivers
+    # whole; awaited[0] is the seq of the newest one, whose answer the lockstep waits for.
+    state_inj = (
+        FaultInjector(fault_config_for(sc.faults, seed=sc.seed + 2))
+        if opts.state_faults and opts.clock == "lockstep"
+        else None
+    )
+    awaited = [0]
     try:
         last_footholds_t = -1.0
         last_footholds_n = -1
+
+        def send_state(state: wire.State, payload: bytes) -> None:
+            if state_inj is None:
+                link.send_state(payload)
+                awaited[0] = state.seq
+                return
+            state_inj.admit(payload, sim.t)
+            while (out := state_inj.pop_due(sim.t)) is not None:
+                link.send_state(out)
+                try:
+                    awaited[0] = wire.decode_state(out).seq  # a corrupted one is dropped there: no answer
+                except wire.DecodeError:
+                    pass
 
         def publish(state: wire.State, payload: bytes | None = None) -> None:
             nonlocal last_footholds_t, last_footholds_n
@@ -136,7 +179,10 @@ def run_sim(opts: SimOptions) -> SimResult:
                 if truth_log is not None and n_vis != last_footholds_n:
                     truth_log.write("/terrain/footholds", t, fh)
                 last_footholds_t, last_footholds_n = t, n_vis
-            link.send_state(payload if payload is not None else wire.encode_state(state))
+            if started:
+                send_state(state, payload if payload is not None else wire.encode_state(state))
+            else:
+                link.send_state(payload if payload is not None else wire.encode_state(state))
             truth = sim.truth()
             if truth_log is not None:
                 truth_log.write("/sim/truth", t, truth)
@@ -145,11 +191,11 @@ def run_sim(opts: SimOptions) -> SimResult:
                 # ~10x faster; NaN/inf as null, as in truth.mcap.
                 link.publish_truth(orjson.dumps(truth))
 
+        started = False
         state = sim.state()
         publish(state)
         # Wait for the first valid command, republishing the first state.
         t_connect = time.monotonic()
-        started = False
         while not started and not stop.flag:
             # Faults start with the run: the first command comes straight from the link (a delay
             # measured in simulated time would never end while the simulator waits at t = 0).
@@ -177,13 +223,18 @@ def run_sim(opts: SimOptions) -> SimResult:
                 precise = precise_timers()
         wall0 = time.monotonic()
         if started:
+            faulty.last_arrival_wall = wall0
+            lost = _Lost(opts.controller_lost_s)
             if opts.clock == "lockstep":
                 state = _lockstep_loop(
-                    sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop, physics_us
+                    sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop, physics_us, lost, awaited
                 )
             else:
                 spin_s = REALTIME_SPIN_PRECISE_S if precise else REALTIME_SPIN_S
                 state = _realtime_loop(sim, faulty, rx, publish, state, duration, stop, physics_us, spin_s)
+            if lost.at_s is not None:
+                reason = "controller_lost"
+                lost_at = lost.at_s
             if stop.flag:
                 reason = "signal"
         elif stop.flag:
@@ -211,6 +262,7 @@ def run_sim(opts: SimOptions) -> SimResult:
         drops=dict(rx.counts),
         injected=dict(faulty.counters),
         reason=reason,
+        controller_lost_at_s=lost_at,
         io_threads=io_threads,
         physics_us=physics_us,
     )
@@ -226,25 +278,51 @@ def _timed_step(sim: Go2Sim, physics_us: list[float], answered_seq: int | None =
     physics_us.append((time.perf_counter() - t0) * 1e6)
 
 
-def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop, physics_us) -> wire.State:  # type: ignore[no-untyped-def]
+@dataclass
+class _Lost:
+    """When the controller went silent: ``at_s`` [s simulated] of its last command, once lost."""
+
+    after_s: float  # [s wall] of silence that make the controller lost
+    at_s: float | None = None
+
+    def check(self, sim: Go2Sim, link: FaultyLink, now: float) -> bool:
+        if self.at_s is None and now - link.last_arrival_wall > self.after_s:
+            self.at_s = sim.last_valid_cmd_t if sim.last_valid_cmd_t is not None else sim.t
+        return self.at_s is not None
+
+
+def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop, physics_us, lost, awaited) -> wire.State:  # type: ignore[no-untyped-def]
+    """``awaited[0]``: seq of the newest state the controller gets (``publish`` sets it); the wait
+    after each tick ends once the answer to it has reached the link."""
+    tail_end: float | None = None
     while sim.t < duration - 1e-9 and not stop.flag:
         _timed_step(sim, physics_us, answered_seq=state.seq)
         sim.next_state_seq()
         state = sim.state()
         publish(state)
+        if tail_end is not None:
+            if sim.t >= tail_end - 1e-9:
+                break
+            continue  # the controller is lost: run the tail without waiting
         deadline = time.monotonic() + timeout_s
         while not stop.flag:
-            remaining = deadline - time.monotonic()
+            # Commands due by now (a delayed one once its simulated delay has passed), in order.
+            for payload in link.drain_commands():
+                cmd = rx.accept(payload)
+                if isinstance(cmd, wire.Command):
+                    sim.apply_command(cmd)
+            if link.answered(awaited[0]):
+                break  # the answer reached the link (applied above, or lost to an injected fault)
+            now = time.monotonic()
+            if lost.check(sim, link, now):
+                tail_end = sim.t + LOST_TAIL_S
+                break
+            remaining = min(deadline, link.last_arrival_wall + lost.after_s + 1e-3) - now
             if remaining <= 0:
-                break
-            payload = link.recv_command(remaining)
-            if payload is None:
-                break
-            cmd = rx.accept(payload)
-            if isinstance(cmd, wire.Command):
-                sim.apply_command(cmd)
-                if cmd.ack == state.seq:
+                if now >= deadline:
                     break
+                continue
+            link.wait_arrival(remaining)
     return state
 
 

@@ -112,6 +112,9 @@ def _check_io_priority(io_priority: int) -> int:
         _fail(f"--io-priority: {io_priority} is not allowed; allowed: 0 (off) to 99")
 
 
+_ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+
+
 def _link_config(
     transport: str,
     prefix: str,
@@ -137,10 +140,21 @@ def _link_config(
     if can_channel:
         kwargs["can_channel"] = can_channel
     if endpoint:
+        proto, _, addr = endpoint.partition("/")
+        if not proto or not addr or proto not in _ZENOH_PROTOCOLS:
+            _fail(
+                f"--endpoint: {endpoint!r} is not allowed; allowed: <protocol>/<host>:<port> like "
+                f"tcp/127.0.0.1:7447 (protocols: {', '.join(_ZENOH_PROTOCOLS)})"
+            )
         if role == "sim":
             kwargs["sim_listen"] = (endpoint,)
         kwargs["connect"] = (endpoint,)
-    return LinkConfig(**kwargs)
+    from go2.transport import TransportError
+
+    try:
+        return LinkConfig(**kwargs)
+    except TransportError as exc:
+        _fail(str(exc))
 
 
 # ---- commands --------------------------------------------------------------------------
@@ -177,31 +191,60 @@ def sim(
         float,
         typer.Option("--connect-timeout", help="Wall time to wait for the first command before giving up [s]."),
     ] = 60.0,
+    controller_lost: Annotated[
+        float,
+        typer.Option(
+            "--controller-lost",
+            help="Lockstep: wall time without any message from the controller after which it is lost and the "
+            "simulator stops (after 0.1 s of simulated time with the motors damped) [s].",
+        ),
+    ] = 1.0,
+    state_faults: Annotated[
+        bool,
+        typer.Option(
+            "--state-faults/--no-state-faults",
+            help="Lockstep: the simulator injects the scenario's faults on the states it sends too, so it waits "
+            "only for the answers to states the controller gets (run the controller with --no-receive-faults; "
+            "`ultraslow run` does both).",
+        ),
+    ] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Folder for truth.mcap and sim_summary.json.")] = None,
     io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
-    """Run the simulator process alone (the Go2's low-level interface over Zenoh or CAN)."""
+    """Run the simulator process alone (the Go2's low-level interface over Zenoh or CAN).
+
+    Exit codes: 0 ran to the end (or stopped by a signal), 1 the controller was lost (lockstep),
+    2 bad arguments or a transport error, 3 no controller ever spoke.
+    """
     _check_choice("--clock", clock, ("lockstep", "realtime"))
+    if controller_lost <= 0:
+        _fail(f"--controller-lost: {controller_lost} must be > 0 s")
     if duration is not None and duration <= 0:
         _fail(f"--duration: {duration} must be > 0 s")
     if lockstep_timeout <= 0:
         _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
     sc = _load_scenario(scenario, set_, seed)
     link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "sim", zenoh_mode, io_priority)
+    from go2.transport import TransportError
     from sim_server.main import SimOptions, run_sim
 
-    res = run_sim(
-        SimOptions(
-            scenario=sc,
-            clock=clock,  # type: ignore[arg-type]
-            link=link,
-            duration_s=duration,
-            out_dir=out,
-            lockstep_timeout_s=lockstep_timeout,
-            connect_timeout_s=connect_timeout,
+    try:
+        res = run_sim(
+            SimOptions(
+                scenario=sc,
+                clock=clock,  # type: ignore[arg-type]
+                link=link,
+                duration_s=duration,
+                out_dir=out,
+                lockstep_timeout_s=lockstep_timeout,
+                connect_timeout_s=connect_timeout,
+                controller_lost_s=controller_lost,
+                state_faults=state_faults,
+            )
         )
-    )
+    except TransportError as exc:
+        _fail(str(exc))
     d = res.to_dict()
     typer.echo(
         json.dumps(d)
@@ -213,6 +256,10 @@ def sim(
     )
     if res.reason == "no_controller":
         raise typer.Exit(3)
+    if res.reason == "controller_lost":
+        if not json_:
+            typer.echo(f"sim: controller lost at t = {res.controller_lost_at_s:.3f} s", err=True)
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -262,6 +309,14 @@ def controller(
     collect_ramp: Annotated[
         float, typer.Option("--collect-ramp", help="With --collect: 0 steps to each target, else its ramp time [s].")
     ] = 0.0,
+    receive_faults: Annotated[
+        bool,
+        typer.Option(
+            "--receive-faults/--no-receive-faults",
+            help="Inject the scenario's faults on the states received (off when the simulator injects them: "
+            "`sim --state-faults`).",
+        ),
+    ] = True,
     io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
@@ -278,6 +333,7 @@ def controller(
                                       collect_ramp, sc.seed)
     link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "controller", zenoh_mode, io_priority)
     from controller.main import ControllerOptions, run_controller
+    from go2.transport import TransportError
 
     try:
         summary = run_controller(
@@ -290,9 +346,10 @@ def controller(
                 connect_timeout_s=connect_timeout,
                 models_dir=models,
                 collect=collect_cfg,
+                faults_on_receive=receive_faults,
             )
         )
-    except ControllerError as exc:
+    except (ControllerError, TransportError) as exc:
         _fail(str(exc))
     typer.echo(
         json.dumps(summary)
@@ -503,12 +560,58 @@ def report(
         reps = [build_report(d) for d in dirs]
     except LogError as exc:
         _fail(str(exc))
+    for d, r in zip(dirs, reps, strict=True):
+        for name in r.get("logs_cut", []):
+            typer.echo(
+                f"report: {d / name} is cut (its writer was killed): the figures cover the part before the cut; "
+                f"`ultraslow log recover {d}` rewrites it so that any MCAP reader opens it",
+                err=True,
+            )
     if json_:
         typer.echo(json.dumps(reps[0] if len(reps) == 1 else reps, indent=2))
     elif len(reps) == 1:
         typer.echo(format_summary(reps[0]))
     else:
         typer.echo(format_side_by_side(reps[0], reps[1], [str(d) for d in dirs]))
+
+
+log_app = typer.Typer(no_args_is_help=True, help="Log files (MCAP): recover a log cut by a killed process.")
+app.add_typer(log_app, name="log")
+
+
+@log_app.command("recover")
+def log_recover(
+    paths: Annotated[list[Path], typer.Argument(help="MCAP files, or run folders (their truth.mcap and run.mcap).")],
+    json_: JsonOpt = False,
+) -> None:
+    """Rewrite each cut log (no closing magic: its writer was killed) as a closed MCAP file with its summary and
+    indexes, so that mcap.reader.make_reader(f).iter_messages() opens it; logs that are whole are left alone.
+
+    Exit codes: 0 every log is whole now, 2 a file is missing, foreign or damaged in the middle (left as it was).
+    """
+    from go2.mcaplog import LogError, is_cut, recover
+
+    files: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = [p / n for n in ("truth.mcap", "run.mcap") if (p / n).is_file()]
+            if not found:
+                _fail(f"PATHS: {str(p)!r} holds neither truth.mcap nor run.mcap")
+            files += found
+        else:
+            files.append(p)
+    results = []
+    for f in files:
+        try:
+            cut = is_cut(f)
+            n = recover(f)
+        except LogError as exc:
+            _fail(str(exc))
+        results.append({"log": str(f), "was_cut": cut, "messages": n})
+        if not json_:
+            typer.echo(f"{f}: {'recovered' if cut else 'whole, left alone'}, {n} messages")
+    if json_:
+        typer.echo(json.dumps(results, indent=2))
 
 
 @app.command()

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from go2.mcaplog import LogError, read_topics
+from go2.mcaplog import LogError, is_cut, read_metadata, read_topics
 
 FALL_HEIGHT_M = 0.15
 FALL_TILT_RAD = 0.8
@@ -164,11 +164,34 @@ def build_report(
         "sim_physics_us_p50": _field(sim_sum, "physics_us_p50", float, None, sim_src),
         "sim_physics_us_p99": _field(sim_sum, "physics_us_p99", float, None, sim_src),
     }
+    rep["stop_reason"] = _field(sim_sum, "stop_reason", str, "", sim_src)
+    rep["controller_lost_at_s"] = _field(sim_sum, "controller_lost_at_s", float, None, sim_src)
+    cut = [n for n in ("truth.mcap", "run.mcap") if (run_dir / n).is_file() and is_cut(run_dir / n)]
+    rep["logs_cut"] = cut
     if launcher_wall_s is not None:
         rep["launcher_wall_s"] = launcher_wall_s
     if (run_dir / "run.mcap").is_file():
+        if not rep["policy"]:
+            rep["policy"] = read_metadata(run_dir / "run.mcap").get("policy", "")
+        if rep["tick_latency_us_p50"] is None:  # no controller summary (a killed controller): its log
+            rep.update(_timing_from_log(run_dir / "run.mcap"))
         rep.update(controller_metrics(run_dir, tr, plots=plots))
     return rep
+
+
+def _timing_from_log(path: Path) -> dict[str, float]:
+    """Tick latency and CPU percentiles from the controller log's ``/timing`` topic."""
+    tm = read_topics(path, ["/timing"])["/timing"]
+    if not tm:
+        return {}
+    lat = np.array([m["recv_to_send_us"] for _, m in tm], dtype=float)
+    cpu = np.array([m["cpu_us"] for _, m in tm], dtype=float)
+    return {
+        "tick_latency_us_p50": float(np.percentile(lat, 50)),
+        "tick_latency_us_p99": float(np.percentile(lat, 99)),
+        "tick_cpu_us_p50": float(np.percentile(cpu, 50)),
+        "tick_cpu_us_p99": float(np.percentile(cpu, 99)),
+    }
 
 
 def _stack(msgs: list[tuple[float, dict[str, Any]]], key: str) -> np.ndarray:
@@ -266,6 +289,8 @@ _SUMMARY_KEYS = (
     "seed",
     "fell",
     "fell_reason",
+    "stop_reason",
+    "watchdog_events",
     "duration_s",
     "wall_s",
     "realtime_factor",
@@ -307,8 +332,18 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _outcome_line(rep: dict[str, Any]) -> str:
+    if "outcome" in rep:
+        return str(rep["outcome"])
+    from tools.run import outcome
+
+    return outcome(rep, rep.get("processes", {}))
+
+
 def format_summary(rep: dict[str, Any]) -> str:
-    lines = [f"{k:28s} {_fmt(rep[k])}" for k in _SUMMARY_KEYS if k in rep]
+    """The report as aligned lines, the outcome first (``ok``, or what went wrong)."""
+    lines = [f"{'outcome':28s} {_outcome_line(rep)}"]
+    lines += [f"{k:28s} {_fmt(rep[k])}" for k in _SUMMARY_KEYS if k in rep]
     return "\n".join(lines)
 
 

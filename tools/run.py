@@ -69,8 +69,71 @@ def describe_exit(rc: int | None) -> str:
     return "exited 0" if rc == 0 else f"exited with code {rc}"
 
 
-def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple[dict, int]:
-    """Run both processes to the end; returns (report, exit code)."""
+#: Exit codes of ``ultraslow run`` (and ``collect``), as ``--help`` states them.
+EXIT_OK = 0  # both processes ran to the end and the robot did not fall
+EXIT_FAILED = 1  # the robot fell, the controller was lost, or a process failed
+EXIT_INTERRUPTED = 130  # Ctrl-C
+
+
+@dataclass
+class Progress:
+    """What a run has done so far, from the simulator's ground truth (``<prefix>/sim/truth``)."""
+
+    t_s: float = 0.0  # [s simulated]
+    duration_s: float = 0.0  # [s simulated] the run's length
+    support: str = ""  # feet on the ground, e.g. "4 legs" or "FL+RR"
+    steps: int = 0  # two-leg phases begun (as the report's ``steps``)
+    damping: bool = False  # the watchdog damps the motors
+
+    _LEGS = ("FR", "FL", "RR", "RL")
+
+    def take(self, truth: dict) -> None:
+        contact = [bool(c) for c in truth.get("feet_contact", [])]
+        support = "4 legs" if all(contact) else "+".join(n for n, c in zip(self._LEGS, contact, strict=False) if c)
+        if sum(contact) == 2 and self.support in ("4 legs", "3 legs") and support != self.support:
+            self.steps += 1
+        self.support = support if sum(contact) != 3 else "3 legs"
+        self.t_s = float(truth.get("t", self.t_s))
+        self.damping = bool(truth.get("damping", False))
+
+
+class _TruthWatch:
+    """Follows the simulator's truth side channel for :class:`Progress` (never fails the run)."""
+
+    def __init__(self, endpoint: str, duration_s: float) -> None:
+        from go2.transport import LinkConfig, TransportError, TruthListener
+
+        self.progress = Progress(duration_s=duration_s)
+        try:
+            self._listener: TruthListener | None = TruthListener(LinkConfig(connect=(endpoint,)))
+        except TransportError:
+            self._listener = None
+
+    def poll(self) -> Progress:
+        if self._listener is not None:
+            import orjson
+
+            for _t, payload in self._listener.drain_truth():
+                try:
+                    self.progress.take(orjson.loads(payload))
+                except (ValueError, TypeError):
+                    continue
+        return self.progress
+
+    def close(self) -> None:
+        if self._listener is not None:
+            self._listener.close()
+
+
+def launch(
+    opts: RunOptions,
+    echo: Callable[[str], None] | None = None,
+    progress: Callable[[Progress], None] | None = None,
+) -> tuple[dict, int]:
+    """Run both processes to the end; returns (report, exit code: EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED).
+
+    progress: called about four times a second with the run's :class:`Progress` (None: not followed).
+    """
     from tools.report import build_report
 
     sc = opts.scenario
@@ -94,15 +157,25 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
     if opts.lockstep_timeout_s is not None:
         sim_cmd += ["--lockstep-timeout", str(opts.lockstep_timeout_s)]
     ctl_cmd = py + ["controller", "--policy", opts.policy, "--json"] + common + list(opts.extra_controller_args)
+    if opts.clock == "lockstep":
+        # Both directions' faults at the simulator, which then knows which states the controller gets
+        # (and waits for the answers to those only): a lost state costs the robot a tick, not a timeout.
+        sim_cmd.append("--state-faults")
+        ctl_cmd.append("--no-receive-faults")
     env = dict(os.environ)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env[var] = "1"
     if echo:
         echo(f"run: {sc.name} policy={opts.policy} clock={opts.clock} transport={opts.transport} -> {out}")
     t0 = time.monotonic()
+    duration = opts.duration_s if opts.duration_s is not None else sc.duration_s
     with open(out / "sim.log", "wb") as sim_log, open(out / "controller.log", "wb") as ctl_log:
         sim_p = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT, env=env)
         ctl_p = subprocess.Popen(ctl_cmd, stdout=ctl_log, stderr=subprocess.STDOUT, env=env)
+        pids = {"sim": sim_p.pid, "controller": ctl_p.pid}
+        (out / "processes.json").write_text(json.dumps({k: {"pid": v} for k, v in pids.items()}, indent=2))
+        watch = _TruthWatch(endpoint, duration) if progress is not None else None
+        next_progress = 0.0
         interrupted = False
         ctl_died_first: int | None = None
         # Ctrl-C must reach this loop even when the launcher was started with SIGINT ignored (a
@@ -115,8 +188,11 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
             while sim_p.poll() is None:
                 if ctl_died_first is None and ctl_p.poll() is not None:
                     ctl_died_first = ctl_p.returncode
-                    if echo:
+                    if echo and ctl_p.returncode != 0:
                         echo(f"run: controller {describe_exit(ctl_p.returncode)} while the simulator runs")
+                if watch is not None and progress is not None and time.monotonic() >= next_progress:
+                    next_progress = time.monotonic() + 0.25
+                    progress(watch.poll())
                 time.sleep(0.05)
         except KeyboardInterrupt:
             interrupted = True
@@ -126,6 +202,10 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
         finally:
             if in_main:
                 signal.signal(signal.SIGINT, old_int)
+            if watch is not None:
+                if progress is not None and not interrupted:
+                    progress(watch.poll())
+                watch.close()
         # The simulator is done (or interrupted): stop the controller cleanly.
         if ctl_p.poll() is None:
             try:
@@ -139,21 +219,84 @@ def launch(opts: RunOptions, echo: Callable[[str], None] | None = None) -> tuple
                 p.kill()
                 p.wait()
     wall = time.monotonic() - t0
-    if echo and sim_p.returncode != 0 and not interrupted:
+    lost_at = _controller_lost_at(out)
+    if echo and lost_at is not None:
+        echo(
+            f"run: controller lost at t = {lost_at:.3f} s (controller {describe_exit(ctl_p.returncode)}); "
+            "the simulator damped the motors and stopped"
+        )
+    elif echo and sim_p.returncode != 0 and not interrupted:
         echo(f"run: simulator {describe_exit(sim_p.returncode)} (see {out / 'sim.log'})")
     if echo and ctl_died_first is None and ctl_p.returncode not in (0, None) and not interrupted:
         echo(f"run: controller {describe_exit(ctl_p.returncode)} (see {out / 'controller.log'})")
     processes = {
-        "sim": {"exit": describe_exit(sim_p.returncode), "returncode": sim_p.returncode},
-        "controller": {"exit": describe_exit(ctl_p.returncode), "returncode": ctl_p.returncode},
+        "sim": {"pid": sim_p.pid, "exit": describe_exit(sim_p.returncode), "returncode": sim_p.returncode},
+        "controller": {"pid": ctl_p.pid, "exit": describe_exit(ctl_p.returncode), "returncode": ctl_p.returncode},
     }
     (out / "processes.json").write_text(json.dumps(processes, indent=2))
+    recovered = _recover_cut_logs(out)
     report = build_report(out, policy=opts.policy, launcher_wall_s=wall, plots=opts.plots)
     report["processes"] = processes
+    if recovered:
+        report["logs_recovered"] = recovered
+    report["outcome"] = outcome(report, processes)
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    rc = 0
+    rc = EXIT_OK
     if interrupted:
-        rc = 130
-    elif sim_p.returncode != 0 or ctl_p.returncode != 0 or ctl_died_first not in (None, 0):
-        rc = 1
+        rc = EXIT_INTERRUPTED
+    elif (
+        sim_p.returncode != 0
+        or ctl_p.returncode != 0
+        or ctl_died_first not in (None, 0)
+        or report.get("fell")
+        or report.get("controller_lost_at_s") is not None
+    ):
+        rc = EXIT_FAILED
     return report, rc
+
+
+def _controller_lost_at(out: Path) -> float | None:
+    try:
+        v = json.loads((out / "sim_summary.json").read_text()).get("controller_lost_at_s")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return float(v) if isinstance(v, int | float) else None
+
+
+def outcome(report: dict, processes: dict) -> str:
+    """One line: how the run ended (``ok`` when both processes ran to the end and the robot stood)."""
+    parts = []
+    if report.get("controller_lost_at_s") is not None:
+        parts.append(f"controller lost at t = {report['controller_lost_at_s']:.3f} s")
+    lost = report.get("controller_lost_at_s") is not None
+    for name in ("controller", "sim"):
+        p = processes.get(name, {})
+        if name == "sim" and lost and p.get("returncode") == 1:
+            continue  # the simulator's exit code for a lost controller, said above
+        if p.get("returncode") not in (0, None):
+            parts.append(f"{name} {p.get('exit')}")
+    if report.get("watchdog_events"):
+        parts.append(f"watchdog damped the motors {report['watchdog_events']} time(s)")
+    if report.get("fell"):
+        parts.append(f"fell at t = {report.get('fell_at_s') or 0.0:.3f} s ({report.get('fell_reason')})")
+    if report.get("logs_cut"):
+        parts.append("cut logs: " + ", ".join(report["logs_cut"]))
+    if report.get("logs_recovered"):
+        parts.append("logs cut by a killed process, recovered: " + ", ".join(report["logs_recovered"]))
+    return "; ".join(parts) if parts else "ok"
+
+
+def _recover_cut_logs(out: Path) -> list[str]:
+    """Rewrite every cut log of the run folder so that any MCAP reader opens it (see go2.mcaplog)."""
+    from go2.mcaplog import LogError, is_cut, recover
+
+    done = []
+    for name in ("truth.mcap", "run.mcap"):
+        p = out / name
+        try:
+            if p.is_file() and is_cut(p):
+                recover(p)
+                done.append(name)
+        except LogError:
+            continue
+    return done
