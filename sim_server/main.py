@@ -14,7 +14,8 @@ robot is: each state goes out at its own wall time and the command that answers 
 at the next tick (see :func:`_realtime_loop`).
 
 Lockstep: when nothing at all has come from the controller for ``controller_lost_s`` of wall
-time, the controller is lost: the simulator runs a last ``LOST_TAIL_S`` of simulated time
+time, or at once on SIGUSR1 (``ultraslow run`` sends it when the controller process ends before
+the simulator), the controller is lost: the simulator runs a last ``LOST_TAIL_S`` of simulated time
 without waiting (the watchdog damps the motors, as on the robot), stops with the stop reason
 ``controller_lost`` and records when (``controller_lost_at_s``: simulated time of the last valid
 command). Realtime runs on with the motors damped, as the robot does, so a restarted
@@ -24,10 +25,12 @@ controller can take over (:class:`go2.wire.Receiver` says when it may).
 from __future__ import annotations
 
 import json
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import orjson
@@ -73,7 +76,7 @@ class SimOptions:
     out_dir: Path | None = None  # truth.mcap and sim_summary.json go here
     lockstep_timeout_s: float = 0.25  # [s wall] wait for the answering command
     connect_timeout_s: float = 60.0  # [s wall] wait for the first command, then give up
-    controller_lost_s: float = 1.0  # [s wall] lockstep: nothing from the controller this long: it is lost
+    controller_lost_s: float = 2.0  # [s wall] lockstep: nothing from the controller this long: it is lost
     #: lockstep: the simulator also injects the scenario's faults on the states it sends (seeded as
     #: the controller's receive side would be; run that controller with faults_on_receive off), so
     #: it knows which states the controller gets and waits for the answer to those only.
@@ -141,6 +144,7 @@ def run_sim(opts: SimOptions) -> SimResult:
     physics_us: list[float] = []
     faulty = FaultyLink(link, _fault_config(sc), clock=lambda: sim.t)
     lost_at: float | None = None
+    old_usr1: Any = None
     # States the controller will get: all of them, or with state_faults those the injector delivers
     # whole; awaited[0] is the seq of the newest one, whose answer the lockstep waits for.
     state_inj = (
@@ -209,6 +213,7 @@ def run_sim(opts: SimOptions) -> SimResult:
             cmd = rx.accept(payload)
             if isinstance(cmd, wire.Command):
                 sim.apply_command(cmd)
+                faulty.max_raw_ack = max(faulty.max_raw_ack, cmd.ack)  # the first state is answered
                 started = True
         quiet_gc()
         prompt_threads()
@@ -225,6 +230,8 @@ def run_sim(opts: SimOptions) -> SimResult:
         if started:
             faulty.last_arrival_wall = wall0
             lost = _Lost(opts.controller_lost_s)
+            if opts.clock == "lockstep" and threading.current_thread() is threading.main_thread():
+                old_usr1 = signal.signal(signal.SIGUSR1, lambda *_: setattr(lost, "told", True))
             if opts.clock == "lockstep":
                 state = _lockstep_loop(
                     sim, faulty, rx, publish, state, duration, opts.lockstep_timeout_s, stop, physics_us, lost, awaited
@@ -240,6 +247,8 @@ def run_sim(opts: SimOptions) -> SimResult:
         elif stop.flag:
             reason = "signal"
     finally:
+        if old_usr1 is not None:
+            signal.signal(signal.SIGUSR1, old_usr1)
         wall = time.monotonic() - wall0
         link.close()
         if truth_log is not None:
@@ -256,6 +265,7 @@ def run_sim(opts: SimOptions) -> SimResult:
             "watchdog_events": c.watchdog_events,
             "deadline_misses": c.deadline_misses,
             "realtime_overruns": c.overruns,
+            "lockstep_timeouts": c.lockstep_timeouts,
             "commands_accepted": rx.accepted,
             "controller_restarts": rx.restarts,
         },
@@ -285,8 +295,10 @@ class _Lost:
     after_s: float  # [s wall] of silence that make the controller lost
     at_s: float | None = None
 
+    told: bool = False  # SIGUSR1: the supervisor saw the controller process end
+
     def check(self, sim: Go2Sim, link: FaultyLink, now: float) -> bool:
-        if self.at_s is None and now - link.last_arrival_wall > self.after_s:
+        if self.at_s is None and (self.told or now - link.last_arrival_wall > self.after_s):
             self.at_s = sim.last_valid_cmd_t if sim.last_valid_cmd_t is not None else sim.t
         return self.at_s is not None
 
@@ -320,9 +332,10 @@ def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop, phy
             remaining = min(deadline, link.last_arrival_wall + lost.after_s + 1e-3) - now
             if remaining <= 0:
                 if now >= deadline:
+                    sim.counters.lockstep_timeouts += 1
                     break
                 continue
-            link.wait_arrival(remaining)
+            link.wait_arrival(min(remaining, 0.1))
     return state
 
 

@@ -62,6 +62,7 @@ class SimCounters:
     watchdog_events: int = 0
     deadline_misses: int = 0
     overruns: int = 0  # realtime: periods the simulator itself was more than one period late
+    lockstep_timeouts: int = 0  # lockstep: ticks whose wait for the answer ran out its wall-time timeout
     ticks: int = 0
     drops: dict[str, int] = field(default_factory=dict)
 

@@ -196,9 +196,9 @@ def sim(
         typer.Option(
             "--controller-lost",
             help="Lockstep: wall time without any message from the controller after which it is lost and the "
-            "simulator stops (after 0.1 s of simulated time with the motors damped) [s].",
+            "simulator stops (after 0.1 s of simulated time with the motors damped; SIGUSR1 does it at once) [s].",
         ),
-    ] = 1.0,
+    ] = 2.0,
     state_faults: Annotated[
         bool,
         typer.Option(
@@ -390,7 +390,13 @@ def run(
     io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
-    """Launch simulator and controller as two OS processes, supervise them, write logs and report.json."""
+    """Launch simulator and controller as two OS processes, supervise them, write logs and report.json.
+
+    On a terminal a progress line shows simulated time, the feet on the ground and the steps so far
+    (nothing but the JSON under --json). Exit codes: 0 both processes ran to the end and the robot did
+    not fall, 1 the robot fell, the controller was lost (lockstep: "controller lost at t = ... s") or a
+    process failed, 2 bad arguments, 130 interrupted.
+    """
     from controller.core import POLICIES
 
     _check_choice("--policy", policy, POLICIES)
@@ -902,7 +908,11 @@ def sweep_gait(
     ] = None,
     json_: JsonOpt = False,
 ) -> None:
-    """Matrix of course runs (variants x policies): a markdown table of the metrics against the targets."""
+    """Matrix of course runs (variants x policies): a markdown table of the metrics against the targets.
+
+    Exit codes: 0 every run ran and met every target, 1 a run failed or missed a target, 2 bad arguments,
+    130 interrupted.
+    """
     import time as _time
 
     from tools.sweep import GaitSweepConfig, SweepError, gait_scenarios, parse_policies, parse_variants
@@ -943,8 +953,12 @@ def sweep_gait(
         typer.echo(res["table_md"])
         n_pass = sum(1 for r in res["rows"] if r["pass"])
         typer.echo(f"\n{n_pass} of {len(res['rows'])} runs pass; sweep.json, table.md: {out_dir}")
-    if any(r["rc"] != 0 for r in res["rows"]):
-        raise typer.Exit(1)
+    raise typer.Exit(_sweep_exit_code(res["rows"]))
+
+
+def _sweep_exit_code(rows: list[dict[str, Any]]) -> int:
+    """0 only when every run of the sweep ran (exit 0) and met every target; else 1."""
+    return 0 if rows and all(r.get("rc") == 0 and r.get("pass") for r in rows) else 1
 
 
 def main() -> None:  # pragma: no cover

@@ -181,7 +181,7 @@ def build_report(
 
 def _timing_from_log(path: Path) -> dict[str, float]:
     """Tick latency and CPU percentiles from the controller log's ``/timing`` topic."""
-    tm = read_topics(path, ["/timing"])["/timing"]
+    tm = [(t, m) for t, m in read_topics(path, ["/timing"])["/timing"] if "recv_to_send_us" in m and "cpu_us" in m]
     if not tm:
         return {}
     lat = np.array([m["recv_to_send_us"] for _, m in tm], dtype=float)

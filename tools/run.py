@@ -8,6 +8,7 @@ logs are kept and the exit code is non-zero.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -177,7 +178,7 @@ def launch(
         watch = _TruthWatch(endpoint, duration) if progress is not None else None
         next_progress = 0.0
         interrupted = False
-        ctl_died_first: int | None = None
+        ctl_died_first: int | None = None  # the controller's exit code if it ended before the simulator
         # Ctrl-C must reach this loop even when the launcher was started with SIGINT ignored (a
         # background job of a non-interactive shell inherits SIG_IGN); its children handle it too.
         # Only the main thread may set handlers: a run launched from a worker thread (sweep-gait
@@ -188,6 +189,11 @@ def launch(
             while sim_p.poll() is None:
                 if ctl_died_first is None and ctl_p.poll() is not None:
                     ctl_died_first = ctl_p.returncode
+                    if opts.clock == "lockstep" and ctl_p.returncode != 0:
+                        # Lockstep waits for the controller: tell the simulator it is gone (it stops
+                        # after its damped tail; it would find out itself after --controller-lost).
+                        with contextlib.suppress(ProcessLookupError):
+                            sim_p.send_signal(signal.SIGUSR1)
                     if echo and ctl_p.returncode != 0:
                         echo(f"run: controller {describe_exit(ctl_p.returncode)} while the simulator runs")
                 if watch is not None and progress is not None and time.monotonic() >= next_progress:
@@ -241,18 +247,20 @@ def launch(
         report["logs_recovered"] = recovered
     report["outcome"] = outcome(report, processes)
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    rc = EXIT_OK
+    return report, exit_code(report, interrupted)
+
+
+def exit_code(report: dict, interrupted: bool = False) -> int:
+    """EXIT_OK only when both processes ran to the end (exit 0), the controller was not lost and the
+    robot did not fall; EXIT_INTERRUPTED after Ctrl-C; else EXIT_FAILED."""
     if interrupted:
-        rc = EXIT_INTERRUPTED
-    elif (
-        sim_p.returncode != 0
-        or ctl_p.returncode != 0
-        or ctl_died_first not in (None, 0)
-        or report.get("fell")
-        or report.get("controller_lost_at_s") is not None
-    ):
-        rc = EXIT_FAILED
-    return report, rc
+        return EXIT_INTERRUPTED
+    procs = report.get("processes", {})
+    if any(procs.get(n, {}).get("returncode") != 0 for n in ("sim", "controller")):
+        return EXIT_FAILED
+    if report.get("fell") or report.get("controller_lost_at_s") is not None:
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 def _controller_lost_at(out: Path) -> float | None:

@@ -1,0 +1,246 @@
+"""What a user meets when things go wrong: a lost controller, faults in lockstep, transport errors,
+cut logs, exit codes and progress."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from go2.mcaplog import McapLog, is_cut, read_messages, recover
+from go2.scenario import load_scenario
+from tools.run import EXIT_FAILED, EXIT_OK, Progress, RunOptions, exit_code, launch, outcome
+
+REPO = Path(__file__).resolve().parents[1]
+PY = [sys.executable, "-m", "tools.cli"]
+
+
+def _cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(PY + list(args), cwd=REPO, capture_output=True, text=True, timeout=timeout)
+
+
+# ---- 1. lockstep: a lost controller, and faults that cost simulated time only --------------------
+
+
+def test_lockstep_run_ends_soon_after_the_controller_is_killed(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    p = subprocess.Popen(
+        PY + ["run", "--scenario", "balance", "--policy", "vbl", "--duration", "30", "--out", str(out)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "run.mcap").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(3.0)
+        pid = json.loads((out / "processes.json").read_text())["controller"]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        stdout, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == EXIT_FAILED, stdout
+    assert "controller lost at t = " in stdout, stdout
+    sim = json.loads((out / "sim_summary.json").read_text())
+    assert sim["stop_reason"] == "controller_lost"
+    # The simulator stopped within 2 s of wall time of the kill (it was 30 min before: one tick
+    # per lockstep timeout), after its tail of damped motors.
+    assert os.path.getmtime(out / "sim_summary.json") - (time.time() - (time.monotonic() - t_kill)) < 2.0
+    assert sim["sim_s"] < 29.0 and sim["counters"]["watchdog_events"] == 1
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["controller_lost_at_s"] == pytest.approx(sim["controller_lost_at_s"])
+    assert rep["outcome"].startswith("controller lost at t = ")
+    assert "killed by SIGKILL" in rep["outcome"] and "watchdog" in rep["outcome"]
+    assert rep["processes"]["controller"]["pid"] == pid
+    assert rep["policy"] == "vbl" and rep["tick_latency_us_p50"] is not None  # from the log's /timing
+    assert "outcome" in stdout and "controller lost" in stdout.split("outcome", 1)[1].splitlines()[0]
+    # Both logs open with the mcap library's own reader, in log-time order.
+    from mcap.reader import make_reader
+
+    for name in ("truth.mcap", "run.mcap"):
+        with open(out / name, "rb") as f:
+            n = sum(1 for _ in make_reader(f).iter_messages(log_time_order=True))
+        assert n == sum(1 for _ in read_messages(out / name)) > 100, name
+    assert rep.get("logs_recovered") == ["run.mcap"] and rep["logs_cut"] == []
+
+
+def test_lockstep_faults_never_wait_out_a_timeout(tmp_path: Path) -> None:
+    """Drop, latency and corruption on both directions in lockstep: every lost or delayed message
+    costs the robot simulated time, never the wall-clock timeout (5 s here, so one would show)."""
+    sc = load_scenario(
+        "balance", ["faults.drop_rate=0.05", "faults.latency_ms=4", "faults.corrupt_rate=0.05"], seed=None
+    )
+    seen: list[Progress] = []
+    rep, rc = launch(
+        RunOptions(scenario=sc, policy="vbl", duration_s=1.0, out_dir=tmp_path / "f", lockstep_timeout_s=5.0,
+                   plots=False),
+        progress=lambda pr: seen.append(Progress(pr.t_s, pr.duration_s, pr.support, pr.steps)),
+    )
+    sim = json.loads((tmp_path / "f" / "sim_summary.json").read_text())
+    ctl = json.loads((tmp_path / "f" / "controller_summary.json").read_text())
+    assert rc == EXIT_OK and not rep["fell"], rep["outcome"]
+    assert sim["counters"]["lockstep_timeouts"] == 0
+    inj_cmd = sim["faults_injected"]
+    assert inj_cmd["dropped"] > 0 and inj_cmd["corrupted"] > 0 and inj_cmd["delayed"] > 0
+    assert sim["frames_dropped"]["crc"] + sim["frames_dropped"]["bad_dlc"] + sim["frames_dropped"]["malformed"] > 0
+    assert ctl["frames_dropped"]["crc"] + ctl["frames_dropped"]["bad_dlc"] + ctl["frames_dropped"]["malformed"] > 0
+    # Progress was followed from the truth side channel, up to the end.
+    assert seen and seen[-1].t_s == pytest.approx(1.0, abs=0.01) and seen[-1].support == "4 legs"
+    assert all(a.t_s <= b.t_s for a, b in zip(seen, seen[1:], strict=False))
+
+
+def test_progress_counts_two_leg_phases() -> None:
+    pr = Progress(duration_s=10.0)
+    four, two, three = [True] * 4, [False, True, True, False], [True, True, True, False]
+    for i, c in enumerate([four, four, three, two, two, three, four, two, four]):
+        pr.take({"t": 0.1 * i, "feet_contact": c})
+    assert pr.steps == 2 and pr.support == "4 legs" and pr.t_s == pytest.approx(0.8)
+    pr.take({"t": 0.9, "feet_contact": two})
+    assert pr.support == "FL+RR" and pr.steps == 3
+
+
+# ---- 4. exit codes -------------------------------------------------------------------------------
+
+
+def _procs(sim: int = 0, ctl: int = 0) -> dict:
+    return {"sim": {"returncode": sim, "exit": "exited 0"}, "controller": {"returncode": ctl, "exit": "x"}}
+
+
+def test_exit_code_is_zero_only_when_the_run_met_what_it_was_asked() -> None:
+    assert exit_code({"fell": False, "processes": _procs()}) == EXIT_OK
+    assert exit_code({"fell": True, "processes": _procs()}) == EXIT_FAILED
+    assert exit_code({"fell": False, "controller_lost_at_s": 1.2, "processes": _procs(1, -9)}) == EXIT_FAILED
+    assert exit_code({"fell": False, "processes": _procs(0, -9)}) == EXIT_FAILED
+    assert exit_code({"fell": False, "processes": _procs()}, interrupted=True) == 130
+    assert outcome({"fell": False}, _procs()) == "ok"
+    line = outcome({"fell": True, "fell_at_s": 2.5, "fell_reason": "base below 0.15 m"}, _procs())
+    assert line == "fell at t = 2.500 s (base below 0.15 m)"
+
+
+def test_run_exits_nonzero_when_the_robot_falls(tmp_path: Path) -> None:
+    r = _cli(
+        "run", "--scenario", "flat", "--policy", "stand", "--duration", "2.5", "--out", str(tmp_path / "fall"),
+        "--set", "pushes=[{t_s: 1.0, force_n: [0, 600, 0], duration_s: 0.4}]", timeout=300,
+    )
+    rep = json.loads((tmp_path / "fall" / "report.json").read_text())
+    assert rep["fell"], rep["outcome"]
+    assert r.returncode == EXIT_FAILED, r.stdout + r.stderr
+    assert r.stdout.splitlines()[-len(r.stdout.splitlines())].startswith("run:")
+    assert "outcome                      fell at t = " in r.stdout
+
+
+def test_sweep_gait_exits_nonzero_when_a_run_misses_its_targets(monkeypatch: pytest.MonkeyPatch,
+                                                                tmp_path: Path) -> None:
+    import tools.sweep
+    from tools.cli import app
+
+    def fake(cfg, on_start=None, on_done=None):  # type: ignore[no-untyped-def]
+        rows = [{"variant": "seed0", "policy": p, "pass": False, "failed": ["steps"], "rc": 0, "run_dir": "x"}
+                for p in ("nn", "vbl")]
+        return {"rows": rows, "table_md": "| table |"}
+
+    monkeypatch.setattr(tools.sweep, "sweep_gait", fake)
+    res = CliRunner().invoke(app, ["sweep-gait", "--variant", "seed0:seed=0", "--out", str(tmp_path), "--json"])
+    assert res.exit_code == 1, res.output
+
+
+# ---- 2. transport errors are one line ------------------------------------------------------------
+
+
+def _one_error_line(r: subprocess.CompletedProcess[str]) -> str:
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    assert "Traceback" not in r.stderr and " at /" not in lines[0], lines[0]
+    return lines[0]
+
+
+def test_bad_endpoint_is_one_line() -> None:
+    line = _one_error_line(_cli("sim", "--endpoint", "garbage", "--connect-timeout", "1"))
+    assert "--endpoint" in line and "'garbage'" in line and "tcp/127.0.0.1:7447" in line
+    line = _one_error_line(_cli("controller", "--endpoint", "nowhere:1", "--connect-timeout", "1"))
+    assert "--endpoint" in line
+
+
+def test_busy_port_and_unknown_host_are_one_line() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        line = _one_error_line(_cli("sim", "--endpoint", f"tcp/127.0.0.1:{port}", "--connect-timeout", "1"))
+    assert "Address already in use" in line and "another process" in line
+    line = _one_error_line(_cli("sim", "--endpoint", "tcp/no-such-host.invalid:7447", "--connect-timeout", "1"))
+    assert "no-such-host.invalid" in line
+
+
+# ---- 3. cut logs ---------------------------------------------------------------------------------
+
+_WRITE_AND_DIE = """
+import os, sys
+from go2.mcaplog import McapLog
+log = McapLog(sys.argv[1], metadata={"policy": "vbl"}, flush_every_s=0.05)
+for i in range(3000):
+    if i % 2:
+        log.write("/sim/truth", i * 0.002, {"t": i * 0.002, "k": i, "v": [1.0, 2.0]})
+    else:
+        log.write("/timing", i * 0.002, {"recv_to_send_us": 500.0, "cpu_us": 400.0, "state_seq": i})
+os.kill(os.getpid(), 9)
+"""
+
+
+def _cut_log(path: Path) -> None:
+    subprocess.run([sys.executable, "-c", _WRITE_AND_DIE, str(path)], cwd=REPO, check=False, timeout=60)
+    assert path.is_file() and is_cut(path)
+
+
+def test_a_cut_log_is_recovered_for_the_mcap_reader(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    p = tmp_path / "cut.mcap"
+    _cut_log(p)
+    before = list(read_messages(p))
+    assert 2000 < len(before) <= 3000
+    with open(p, "rb") as f:  # the library's usual reader finds no summary in a cut file
+        try:
+            n_lib = sum(1 for _ in make_reader(f).iter_messages(log_time_order=True))
+        except Exception:
+            n_lib = 0
+    assert n_lib == 0
+    r = _cli("log", "recover", str(p))
+    assert r.returncode == 0 and "recovered" in r.stdout, r.stdout + r.stderr
+    assert not is_cut(p)
+    with open(p, "rb") as f:
+        reader = make_reader(f)
+        got = [(c.topic, m.log_time, m.data) for _s, c, m in reader.iter_messages(log_time_order=True)]
+        assert reader.get_summary().statistics.message_count == len(before)
+    assert [(t, round(ts * 1e9)) for t, ts, _ in before] == [(t, lt) for t, lt, _ in got]
+    assert [m for _, _, m in before] == [json.loads(d) for _, _, d in got]
+    assert recover(p) == len(before)  # a whole log is left alone
+
+
+def test_report_says_a_log_is_cut(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    with McapLog(run / "truth.mcap") as log:
+        for i in range(50):
+            log.write("/sim/truth", i * 0.002, {
+                "t": i * 0.002, "base_pos": [0, 0, 0.3], "base_quat": [1, 0, 0, 0], "base_linvel": [0, 0, 0],
+                "base_angvel": [0, 0, 0], "com_pos": [0, 0, 0.3], "feet_pos": [[0, 0, 0]] * 4,
+                "feet_contact": [True] * 4, "nonfoot_contact": False,
+            })
+    _cut_log(run / "run.mcap")
+    r = _cli("report", str(run), "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["logs_cut"] == ["run.mcap"] and rep["policy"] == "vbl" and rep["tick_latency_us_p50"] == 500.0
+    assert "run.mcap is cut" in r.stderr and "ultraslow log recover" in r.stderr
+    assert "cut logs: run.mcap" in _cli("report", str(run)).stdout
