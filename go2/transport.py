@@ -68,6 +68,8 @@ __all__ = [
     "FaultyLink",
     "KeyExprs",
     "LinkConfig",
+    "MAX_MESSAGE_BYTES",
+    "MAX_QUEUED_MESSAGES",
     "SimLink",
     "TransportError",
     "TruthListener",
@@ -97,6 +99,7 @@ _UDP_MULTICAST_DEFAULT_GROUP = "239.74.163.2"  # python-can's IPv4 default (admi
 _CAN_STALE_S = 0.05  # [s] wall: a message in progress this long without its CRC is handed over
 _CAN_RCVBUF_BYTES = 4 * 1024 * 1024  # socket receive buffer asked for (the kernel caps it)
 _FORBIDDEN_KEY_CHARS = set("*$#?") | {" "}
+_CAN_MAX_RECORDS = 64  # frames a message in progress may hold (a WIRE.md message has 14 or 18)
 
 Transport = Literal["zenoh", "can"]
 ZenohMode = Literal["peer", "client"]
@@ -461,6 +464,8 @@ class CanAssembler:
             return None
         if self.in_progress:
             self.records.append(rec)  # ours, or an unknown id the decoder will count
+            if len(self.records) >= _CAN_MAX_RECORDS:  # no CRC in sight: hand it over, bounded
+                return self._hand_over_incomplete()
         else:
             self.counters["orphan"] += 1  # a frame without its header: the message is lost
         return None
@@ -688,8 +693,20 @@ def _shutdown_buses(buses: tuple[can.BusABC, ...]) -> None:
 # ==========================================================================================
 
 
+#: Largest message a link takes [bytes]: 64 records (a WIRE.md message has 14 or 18). Bigger
+#: samples are refused before they are copied (an 8 MB sample would otherwise be queued whole).
+MAX_MESSAGE_BYTES = 64 * RECORD_SIZE
+#: Messages a link queues before it refuses more (~0.5 s of traffic; a loop drains it every tick).
+MAX_QUEUED_MESSAGES = 256
+
+
 class _Link:
-    """Shared machinery: a Zenoh session always, a CAN bus in CAN mode."""
+    """Shared machinery: a Zenoh session always, a CAN bus in CAN mode.
+
+    The receive queue is bounded: a message over ``MAX_MESSAGE_BYTES`` or one that finds
+    ``MAX_QUEUED_MESSAGES`` waiting is refused and counted in ``rx_refused`` (``oversize``,
+    ``queue_full``), so a flood or a huge sample cannot grow the receiver's memory.
+    """
 
     _role: Literal["sim", "client"]
     _rx_key: str
@@ -701,17 +718,27 @@ class _Link:
         self._zenoh = _ZenohSide(cfg, self._role)
         self.keys = self._zenoh.keys
         self._rx: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self.rx_refused: dict[str, int] = {"oversize": 0, "queue_full": 0}
         self._can: _CanSide | None = None
         try:
             if cfg.transport == "can":
                 self._can = _CanSide(cfg, self._rx_header)
             else:
-                rx = self._rx
                 key = getattr(self.keys, self._rx_key)
-                self._zenoh.subscribe(key, lambda s: rx.put(s.payload.to_bytes()))
+                self._zenoh.subscribe(key, self._on_sample)
         except BaseException:
             self._zenoh.close()
             raise
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh's receive thread: queue a message, unless it is too big or the queue is full."""
+        payload = sample.payload
+        if len(payload) > MAX_MESSAGE_BYTES:
+            self.rx_refused["oversize"] += 1
+        elif self._rx.qsize() >= MAX_QUEUED_MESSAGES:
+            self.rx_refused["queue_full"] += 1
+        else:
+            self._rx.put(payload.to_bytes())
 
     # --- receive ---
     def _recv(self, timeout_s: float) -> bytes | None:

@@ -18,8 +18,10 @@ Rounding is round-half-to-even (``numpy.rint``, the same as Python's ``round``).
 Validation order (the first failing check names the drop kind, so every rejected message has
 exactly one kind):
 
-1. ``bad_dlc``: empty payload, a length not a multiple of 16 (a truncated payload counts
-   here), or a record whose ``len`` is not 8 or whose ``len8_dlc`` is not 0.
+0. ``malformed``: not a CAN message at all: an empty payload, a length that is not a multiple
+   of 16 (a truncated payload counts here), or a first record whose can_id is no frame id of
+   WIRE.md in either direction (random bytes).
+1. ``bad_dlc``: a record whose ``len`` is not 8 or whose ``len8_dlc`` is not 0.
 2. ``unknown_id``: a can_id that is not a frame of this message direction (the other
    direction's frames, ids with EFF/RTR/ERR flag bits, anything else).
 3. ``repeated_frame``: a can_id present more than once.
@@ -37,6 +39,18 @@ exactly one kind):
 restart (seq 0, or a backward jump of more than 1000), which is accepted. ``restarts`` counts
 a restart when the seq actually moves back; seq 0 repeated (the simulator republishing its
 first state message while it waits for a controller) is accepted without counting a restart.
+
+Sender policy (the simulator's command receiver; docs/wire-safety.md). The wire has no
+authentication: anyone on the bus can send a valid message. Two rules keep a stray or second
+sender from taking the robot from a live controller:
+
+- takeover (``takeover_quiet_s``): a restart is accepted only once the current sender has been
+  quiet that long (the watchdog time, 20 ms: the motors are damped by then); before that it is
+  dropped as ``stale_seq`` and counted in ``restarts_refused``.
+- forward jump (``max_forward_jump``): a seq more than that far ahead of the last accepted one
+  is held, not accepted, and dropped as ``stale_seq`` (``jumps_held``); the next message is
+  accepted if it follows the live stream (last + 1 ...) or confirms the jump (held + 1 ...).
+  One forged future seq therefore never locks the live controller out.
 """
 
 from __future__ import annotations
@@ -394,10 +408,20 @@ def encode_state(st: State) -> bytes:
 
 
 # --- Decoder ----------------------------------------------------------------------------
+_ALL_IDS = frozenset(
+    [CMD_HEADER_ID, STATE_HEADER_ID, IMU_QUAT_ID, IMU_GYRO_ID, IMU_ACC_ID, FOOT_FORCE_ID, CRC_ID]
+    + [MOTOR_CMD_BASE + i for i in range(N_MOTORS)]
+    + [MOTOR_STATE_BASE + i for i in range(N_MOTORS)]
+)
+
+
 def _records(payload: bytes) -> np.ndarray:
     n = len(payload)
     if n == 0 or n % RECORD_SIZE:
-        raise DecodeError("bad_dlc", f"payload length {n} is not a positive multiple of {RECORD_SIZE}")
+        raise DecodeError("malformed", f"payload length {n} is not a positive multiple of {RECORD_SIZE}")
+    first = int.from_bytes(payload[:4], "little")
+    if first not in _ALL_IDS:
+        raise DecodeError("malformed", f"first record can_id 0x{first:X} is no frame of WIRE.md (not a CAN message)")
     return np.frombuffer(payload, dtype=_REC)
 
 
@@ -596,10 +620,25 @@ class Receiver:
     restarts: peer restarts seen; last_seq: seq of the last accepted message (None before).
     """
 
-    def __init__(self, kind: Literal["command", "state"]) -> None:
+    def __init__(
+        self,
+        kind: Literal["command", "state"],
+        takeover_quiet_s: float | None = None,
+        max_forward_jump: int | None = None,
+    ) -> None:
         if kind not in ("command", "state"):
             raise WireError(f"kind: {kind!r} is not allowed; allowed 'command', 'state'")
+        if takeover_quiet_s is not None and not takeover_quiet_s >= 0:
+            raise WireError(f"takeover_quiet_s: {takeover_quiet_s!r} is not allowed; allowed a number >= 0 [s]")
+        if max_forward_jump is not None and (not isinstance(max_forward_jump, int) or max_forward_jump < 1):
+            raise WireError(f"max_forward_jump: {max_forward_jump!r} is not allowed; allowed an integer >= 1")
         self.kind = kind
+        self.takeover_quiet_s = takeover_quiet_s
+        self.max_forward_jump = max_forward_jump
+        self.restarts_refused = 0
+        self.jumps_held = 0
+        self._last_t: float | None = None  # now_s of the last accepted message
+        self._held: int | None = None  # seq of a held forward jump
         self._decode = decode_command if kind == "command" else decode_state
         self.counts: dict[str, int] = {}
         self.accepted = 0
@@ -613,15 +652,20 @@ class Receiver:
         self.counts = dict.fromkeys(DROP_KINDS, 0)
         self.accepted = 0
         self.restarts = 0
+        self.restarts_refused = 0
+        self.jumps_held = 0
         self.last_seq = None
         self.last_error = None
+        self._last_t = None
+        self._held = None
 
     def _drop(self, kind: str, message: str) -> None:
         self.counts[kind] += 1
         self.last_error = message
 
-    def accept(self, payload: bytes) -> Command | State | None:
-        """The decoded message, or None (dropped and counted by kind)."""
+    def accept(self, payload: bytes, now_s: float = 0.0) -> Command | State | None:
+        """The decoded message, or None (dropped and counted by kind). ``now_s`` [s]: the clock of
+        the takeover rule (the simulator passes simulated time)."""
         try:
             msg = self._decode(payload)
         except DecodeError as e:
@@ -631,11 +675,34 @@ class Receiver:
         last = self.last_seq
         if last is not None and seq <= last:
             if seq == 0 or last - seq > RESTART_JUMP:
+                quiet = self.takeover_quiet_s
+                if quiet is not None and self._last_t is not None and now_s - self._last_t < quiet - 1e-12:
+                    self.restarts_refused += 1
+                    self._drop(
+                        "stale_seq",
+                        f"stale_seq: restart to seq {seq} while seq {last} came {now_s - self._last_t:.4f} s ago; "
+                        f"allowed after {quiet} s of quiet",
+                    )
+                    return None
                 if seq < last:
                     self.restarts += 1
+                self._held = None
             else:
                 self._drop("stale_seq", f"stale_seq: seq {seq} after {last}; allowed > {last}")
                 return None
+        elif last is not None and self.max_forward_jump is not None and seq - last > self.max_forward_jump:
+            held = self._held
+            if held is None or not 0 < seq - held <= self.max_forward_jump:
+                self._held = seq
+                self.jumps_held += 1
+                self._drop(
+                    "stale_seq",
+                    f"stale_seq: seq {seq} jumps {seq - last} ahead of {last}; held until the next message "
+                    f"confirms it (allowed <= {self.max_forward_jump} ahead)",
+                )
+                return None
+            self._held = None  # confirmed: the sender did jump
         self.last_seq = seq
+        self._last_t = now_s
         self.accepted += 1
         return msg

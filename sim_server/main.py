@@ -48,7 +48,7 @@ from go2.procinfo import (
 )
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import FaultConfig, FaultInjector, FaultyLink, LinkConfig, SimLink, fault_config_for
-from sim_server.sim import Go2Sim
+from sim_server.sim import WATCHDOG_S, Go2Sim
 
 FIRST_STATE_REPEAT_S = 0.1
 FOOTHOLDS_PERIOD_S = 0.1
@@ -96,6 +96,7 @@ class SimResult:
     controller_lost_at_s: float | None = None  # [s simulated] last command before the controller was lost
     io_threads: dict = field(default_factory=dict)  # IoThreads.to_dict() once a controller spoke
     physics_us: list[float] = field(default_factory=list)  # [µs wall] each tick's 10 physics steps
+    link_refused: dict[str, int] = field(default_factory=dict)  # messages the link refused (oversize, queue full)
 
     def _physics_pct(self, p: float) -> float | None:
         return float(np.percentile(self.physics_us, p)) if self.physics_us else None
@@ -109,6 +110,7 @@ class SimResult:
             "counters": self.counters,
             "frames_dropped": self.drops,
             "faults_injected": self.injected,
+            "link_refused": self.link_refused,
             "stop_reason": self.reason,
             "controller_lost_at_s": self.controller_lost_at_s,
             "peak_rss_mb": peak_rss_mb(),
@@ -129,7 +131,9 @@ def run_sim(opts: SimOptions) -> SimResult:
     sc = opts.scenario
     duration = opts.duration_s if opts.duration_s is not None else sc.duration_s
     sim = Go2Sim(sc)
-    rx = wire.Receiver("command")
+    # Sender policy (go2.wire.Receiver, docs/wire-safety.md): a restart takes over only once the live
+    # controller has been quiet for the watchdog time; one forged future seq is held, not obeyed.
+    rx = wire.Receiver("command", takeover_quiet_s=WATCHDOG_S, max_forward_jump=wire.RESTART_JUMP)
     stop = StopOnSignals()
     truth_log = None
     if opts.out_dir is not None:
@@ -210,7 +214,7 @@ def run_sim(opts: SimOptions) -> SimResult:
                     break
                 link.send_state(wire.encode_state(state))
                 continue
-            cmd = rx.accept(payload)
+            cmd = rx.accept(payload, sim.t)
             if isinstance(cmd, wire.Command):
                 sim.apply_command(cmd)
                 faulty.max_raw_ack = max(faulty.max_raw_ack, cmd.ack)  # the first state is answered
@@ -268,7 +272,10 @@ def run_sim(opts: SimOptions) -> SimResult:
             "lockstep_timeouts": c.lockstep_timeouts,
             "commands_accepted": rx.accepted,
             "controller_restarts": rx.restarts,
+            "restarts_refused": rx.restarts_refused,
+            "seq_jumps_held": rx.jumps_held,
         },
+        link_refused=link.rx_refused,
         drops=dict(rx.counts),
         injected=dict(faulty.counters),
         reason=reason,
@@ -320,7 +327,7 @@ def _lockstep_loop(sim, link, rx, publish, state, duration, timeout_s, stop, phy
         while not stop.flag:
             # Commands due by now (a delayed one once its simulated delay has passed), in order.
             for payload in link.drain_commands():
-                cmd = rx.accept(payload)
+                cmd = rx.accept(payload, sim.t)
                 if isinstance(cmd, wire.Command):
                     sim.apply_command(cmd)
             if link.answered(awaited[0]):
@@ -381,7 +388,7 @@ def _realtime_loop(  # type: ignore[no-untyped-def]
         publish(nxt, nxt_payload)
         newest: wire.Command | None = None
         for payload in drained:
-            cmd = rx.accept(payload)
+            cmd = rx.accept(payload, sim.t)
             if isinstance(cmd, wire.Command):
                 newest = cmd
         if newest is not None:

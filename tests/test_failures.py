@@ -244,3 +244,102 @@ def test_report_says_a_log_is_cut(tmp_path: Path) -> None:
     assert rep["logs_cut"] == ["run.mcap"] and rep["policy"] == "vbl" and rep["tick_latency_us_p50"] == 500.0
     assert "run.mcap is cut" in r.stderr and "ultraslow log recover" in r.stderr
     assert "cut logs: run.mcap" in _cli("report", str(run)).stdout
+
+
+# ---- 6. wire safety ------------------------------------------------------------------------------
+
+
+def _cmd(seq: int, ack: int = 0) -> bytes:
+    import numpy as np
+
+    from go2 import wire
+
+    z = np.zeros(12)
+    return wire.encode_command(wire.Command(seq=seq, ack=ack, p_des=z, v_des=z, kp=z, kd=z, t_ff=z))
+
+
+def _sim_receiver():  # type: ignore[no-untyped-def]
+    from go2 import wire
+    from sim_server.sim import WATCHDOG_S
+
+    return wire.Receiver("command", takeover_quiet_s=WATCHDOG_S, max_forward_jump=wire.RESTART_JUMP)
+
+
+def test_seq_zero_takes_over_only_after_the_live_controller_went_quiet() -> None:
+    rx = _sim_receiver()
+    t = 0.0
+    for k in range(100):
+        assert rx.accept(_cmd(k), t) is not None
+        t += 0.002
+    # A second sender starting at seq 0 while the controller is live: refused, the live one goes on.
+    assert rx.accept(_cmd(0), t) is None and rx.restarts_refused == 1 and rx.counts["stale_seq"] == 1
+    assert rx.accept(_cmd(100), t + 0.002) is not None
+    # After the watchdog time of quiet (the motors are damped by then) a restart takes over.
+    assert rx.accept(_cmd(0), t + 0.002 + 0.020) is not None and rx.restarts == 1
+    assert rx.accept(_cmd(1), t + 0.024) is not None
+
+
+def test_one_forged_future_seq_does_not_lock_the_controller_out() -> None:
+    rx = _sim_receiver()
+    for k in range(10):
+        assert rx.accept(_cmd(k), k * 0.002) is not None
+    assert rx.accept(_cmd(500_000), 0.02) is None and rx.jumps_held == 1
+    for k in range(10, 20):  # the live controller is still obeyed, tick after tick
+        assert rx.accept(_cmd(k), k * 0.002) is not None, k
+    assert rx.last_seq == 19
+    # A real jump (a sender that did move ahead) is taken on its second message.
+    assert rx.accept(_cmd(900_000), 0.05) is None
+    assert rx.accept(_cmd(900_001), 0.052) is not None and rx.last_seq == 900_001
+
+
+def test_random_and_empty_payloads_are_malformed_not_bad_dlc() -> None:
+    import random
+
+    from go2 import wire
+
+    rng = random.Random(3)
+    for kind in ("command", "state"):
+        rx = wire.Receiver(kind)  # type: ignore[arg-type]
+        payloads = [b"", b"\x00" * 7] + [rng.randbytes(rng.randrange(1, 600)) for _ in range(200)]
+        payloads += [rng.randbytes(16 * rng.randrange(1, 30)) for _ in range(200)]
+        for p in payloads:
+            assert rx.accept(p) is None
+        assert rx.counts["malformed"] == len(payloads) and rx.counts["bad_dlc"] == 0, rx.counts
+
+
+def test_the_receive_queue_is_bounded(tmp_path: Path) -> None:
+    import zenoh
+
+    from go2.transport import MAX_QUEUED_MESSAGES, LinkConfig, SimLink
+    from tools.run import free_tcp_endpoint
+
+    ep = free_tcp_endpoint()
+    cfg = LinkConfig(sim_listen=(ep,), connect=(ep,), io_priority=0)
+    with SimLink(cfg) as link:
+        zc = zenoh.Config()
+        zc.insert_json5("mode", '"peer"')
+        zc.insert_json5("scouting/multicast/enabled", "false")
+        zc.insert_json5("listen/endpoints", "[]")
+        zc.insert_json5("connect/endpoints", json.dumps([ep]))
+        with zenoh.open(zc) as other:
+            pub = other.declare_publisher("go2/lowcmd", congestion_control=zenoh.CongestionControl.BLOCK)
+            deadline = time.monotonic() + 10
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
+            for _ in range(20):
+                pub.put(b"\x00" * (8 * 1024 * 1024))  # 8 MB each: refused, never queued
+            for k in range(MAX_QUEUED_MESSAGES + 100):
+                pub.put(_cmd(k))
+            deadline = time.monotonic() + 20
+            while sum(link.rx_refused.values()) < 120 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            pub.undeclare()
+        assert link.rx_refused == {"oversize": 20, "queue_full": 100}
+        assert len(link.drain_commands()) == MAX_QUEUED_MESSAGES
+
+
+def test_faults_docstring_says_per_message() -> None:
+    from go2.scenario import Faults
+
+    doc = Faults.__doc__ or ""
+    assert "per frame" not in doc and "whole command message" in doc
