@@ -343,3 +343,80 @@ def test_faults_docstring_says_per_message() -> None:
 
     doc = Faults.__doc__ or ""
     assert "per frame" not in doc and "whole command message" in doc
+
+
+# ---- 8. --help and usage errors ------------------------------------------------------------------
+
+_COMMANDS = ["sim", "controller", "run", "collect", "report", "replay", "train", "certify", "sweep-push",
+             "sweep-gait", "bench", "log recover"]
+
+
+@pytest.mark.parametrize("command", _COMMANDS)
+def test_help_names_values_not_python_types(command: str) -> None:
+    from tools.cli import app
+
+    res = CliRunner().invoke(app, [*command.split(), "--help"], env={"COLUMNS": "200"})
+    assert res.exit_code == 0, res.output
+    for label in ("<str>", "<int>", "<float>", "<path>", "<list[str]>", "<list[Path]>", "<Path>"):
+        assert label not in res.output, (command, label)
+
+
+def test_help_lists_choices_defaults_and_exit_codes() -> None:
+    from tools.cli import app
+
+    run = CliRunner().invoke(app, ["run", "--help"], env={"COLUMNS": "200"}).output
+    assert "--clock [lockstep|realtime]" in run and "--policy [stand|vbl|nn]" in run
+    assert "--transport [zenoh|can]" in run
+    assert "--lockstep-timeout NUMBER" in run and "[default: 0.25]" in run
+    assert "Exit codes: 0" in run and "1 the robot fell" in run
+    assert "Exit codes: 0" in CliRunner().invoke(app, ["sweep-gait", "--help"]).output
+    sim = CliRunner().invoke(app, ["sim", "--help"], env={"COLUMNS": "200"}).output
+    assert "--zenoh-mode [peer|client]" in sim and "--can-interface [auto|socketcan|udp_multicast]" in sim
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["run", "--duration", "abc"], "error: --duration: 'abc' is not allowed; allowed: a number"),
+        (["sim", "--lockstep-timeout=x"], "error: --lockstep-timeout: 'x' is not allowed; allowed: a number"),
+        (["run", "--io-priority", "1.5"], "error: --io-priority: '1.5' is not allowed; allowed: an integer"),
+        (["run", "--bogus"], "error: No such option: --bogus"),
+    ],
+)
+def test_bad_values_get_the_project_error_style(args: list[str], expected: str) -> None:
+    r = _cli(*args, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(expected), r.stderr
+
+
+def test_train_and_replay_take_a_run_folder(tmp_path: Path) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for cmd in (["replay", str(empty)], ["train", str(empty), "--pair", "lfrh"]):
+        r = _cli(*cmd, timeout=60)
+        assert r.returncode == 2 and "holds no run.mcap" in r.stderr and "no such file" not in r.stderr, r.stderr
+    run = tmp_path / "run"
+    run.mkdir()
+    _cut_log(run / "run.mcap")
+    r = _cli("replay", str(run), timeout=60)
+    assert "no such file" not in r.stderr and "holds no run.mcap" not in r.stderr, r.stderr
+
+
+# ---- 5. progress on a terminal, quiet under --json -------------------------------------------------
+
+
+@pytest.mark.skipif(not Path("/usr/bin/script").exists(), reason="needs script(1) for a terminal")
+def test_run_shows_progress_on_a_terminal_and_nothing_under_json(tmp_path: Path) -> None:
+    def in_tty(extra: str) -> str:
+        cmd = (f"{sys.executable} -m tools.cli run --scenario balance --policy stand --duration 0.6 "
+               f"--out {tmp_path / 'r'} {extra}")
+        res = subprocess.run(["script", "-qec", cmd, "/dev/null"], cwd=REPO, capture_output=True, timeout=300)
+        return res.stdout.decode(errors="replace")
+
+    shown = in_tty("")
+    assert "/ 0.60 s" in shown and "steps 0" in shown and "4 legs" in shown
+    assert "controller exited 0" not in shown and "outcome                      ok" in shown
+    quiet = in_tty("--json")
+    assert "/ 0.60 s" not in quiet and "steps 0" not in quiet
+    assert json.loads(quiet[quiet.index("{"):])["fell"] is False

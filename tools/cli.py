@@ -14,14 +14,109 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import json  # noqa: E402
 import sys  # noqa: E402
+import typing  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Annotated, Any, NoReturn  # noqa: E402
 
 import typer  # noqa: E402
+import typer.core  # noqa: E402
 
 from go2.procinfo import IO_THREAD_PRIORITY, check_io_priority  # noqa: E402
 
+
+class _ProjectError(typer._click.exceptions.ClickException):
+    """A command-line error shown in the project's style: one ``error:`` line, exit code 2."""
+
+    exit_code = 2
+
+    def show(self, file: Any = None) -> None:
+        typer.echo(f"error: {self.message}", err=True)
+
+
+def _value_of(args: list[str], hint: str) -> str | None:
+    """The raw value given for an option (``--x v`` or ``--x=v``) among the command-line args."""
+    for opt in hint.strip("'\"").split("/"):
+        opt = opt.strip().strip("'\"")
+        for i, a in enumerate(args):
+            if a == opt and i + 1 < len(args):
+                return args[i + 1]
+            if a.startswith(opt + "="):
+                return a.split("=", 1)[1]
+    return None
+
+
+#: Options whose values are one of a few words: listed in --help as [a|b|c].
+_CHOICES = {
+    "--clock": ("lockstep", "realtime"),
+    "--transport": ("zenoh", "can"),
+    "--zenoh-mode": ("peer", "client"),
+    "--can-interface": ("auto", "socketcan", "udp_multicast"),
+    "--pair": ("lfrh", "rflh"),
+    "--collect": ("lfrh", "rflh"),
+    "--direction": ("lateral", "forward", "both"),
+}
+_POLICY_CHOICES = {"sweep-push": ("vbl", "nn")}
+_TYPE_LABELS = {"float": "NUMBER", "int": "INTEGER", "str": "TEXT", "Path": "PATH", "path": "PATH"}
+
+
+def _polish_params(name: str, cmd: Any) -> None:
+    """--help labels: the choices of a few-word option, NUMBER / INTEGER / TEXT / PATH otherwise (not
+    typer's ``<str>``, ``<list[str]>``)."""
+    for p in getattr(cmd, "params", []):
+        if getattr(p, "metavar", None) is not None or getattr(p, "is_flag", False):
+            continue
+        opts = getattr(p, "opts", [])
+        choices = next((_CHOICES[o] for o in opts if o in _CHOICES), None)
+        if "--policy" in opts:
+            choices = _POLICY_CHOICES.get(name, ("stand", "vbl", "nn"))
+        if choices is not None:
+            p.metavar = "[" + "|".join(choices) + "]"
+            continue
+        ann = p.type_descriptor.annotation
+        args = typing.get_args(ann)
+        if typing.get_origin(ann) is list and args:
+            ann = args[0]
+        if p.param_type_name == "argument":
+            p.metavar = (p.name or "value").upper()  # LOGS, DIRS, MODEL ...
+            p.display_type_rich = lambda ctx: None  # the help text says what it is
+            continue
+        p.metavar = _TYPE_LABELS.get(getattr(ann, "__name__", str(ann)), "VALUE")
+
+
+class _Group(typer.core.TyperGroup):
+    """The command group, with usage errors (a bad number, an unknown option) as one ``error:`` line
+    and --help labels that say what a value is (:func:`_polish_params`)."""
+
+    def get_command(self, ctx: Any, cmd_name: str) -> Any:
+        cmd = super().get_command(ctx, cmd_name)
+        if cmd is not None:
+            _polish_params(cmd_name, cmd)
+            for sub_name, sub in getattr(cmd, "commands", {}).items():
+                _polish_params(sub_name, sub)
+        return cmd
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except typer._click.exceptions.BadParameter as exc:
+            hint = exc.param_hint if isinstance(exc.param_hint, str) else (
+                "/".join(exc.param.opts) if exc.param is not None and getattr(exc.param, "opts", None) else "value"
+            )
+            hint = hint.strip("'\"")
+            value = _value_of(sys.argv[1:] + list(getattr(ctx, "args", [])), hint)
+            what = f"{value!r} is not allowed" if value is not None else "invalid value"
+            msg = exc.message
+            if "valid integer" in msg:
+                msg = "allowed: an integer"
+            elif "valid number" in msg:
+                msg = "allowed: a number"
+            raise _ProjectError(f"{hint}: {what}; {msg} (see --help)") from None
+        except typer._click.exceptions.UsageError as exc:
+            raise _ProjectError(f"{exc.format_message()} (see --help)") from None
+
+
 app = typer.Typer(
+    cls=_Group,
     add_completion=False,
     rich_markup_mode=None,  # help texts carry units in brackets, e.g. "[s]"
     no_args_is_help=True,
@@ -103,6 +198,17 @@ def _load_scenario(scenario: str, sets: list[str] | None, seed: int | None) -> A
         return load_scenario(scenario, sets or (), seed=seed)
     except ScenarioError as exc:
         _fail(str(exc))
+
+
+def _log_file(path: Path, what: str) -> Path:
+    """A controller log: the file itself, or a run folder's run.mcap."""
+    if path.is_dir():
+        if not (path / "run.mcap").is_file():
+            _fail(f"{what}: folder {str(path)!r} holds no run.mcap; allowed: a run folder or a run.mcap file")
+        return path / "run.mcap"
+    if not path.exists():
+        _fail(f"{what}: {str(path)!r}: no such file or folder; allowed: a run folder or a run.mcap file")
+    return path
 
 
 def _check_io_priority(io_priority: int) -> int:
@@ -382,11 +488,13 @@ def run(
         Path | None, typer.Option("--out", help="Output folder; default runs/<scenario>-<policy>-<time>.")
     ] = None,
     lockstep_timeout: Annotated[
-        float | None,
+        float,
         typer.Option(
-            "--lockstep-timeout", help="Simulator's wall time to wait for the answering command in lockstep [s]."
+            "--lockstep-timeout",
+            help="Simulator's wall time to wait for the answering command in lockstep [s] (the controller is "
+            "lost after 2 s without a message).",
         ),
-    ] = None,
+    ] = 0.25,
     io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
@@ -404,25 +512,27 @@ def run(
     _check_choice("--transport", transport, ("zenoh", "can"))
     if duration is not None and duration <= 0:
         _fail(f"--duration: {duration} must be > 0 s")
-    if lockstep_timeout is not None and lockstep_timeout <= 0:
+    if lockstep_timeout <= 0:
         _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
     _check_io_priority(io_priority)
     sc = _load_scenario(scenario, set_, seed)
     from tools.run import RunOptions, launch
 
-    report, rc = launch(
-        RunOptions(
-            scenario=sc,
-            policy=policy,
-            clock=clock,
-            transport=transport,
-            duration_s=duration,
-            out_dir=out,
-            lockstep_timeout_s=lockstep_timeout,
-            io_priority=io_priority,
-        ),
-        echo=None if json_ else typer.echo,
-    )
+    with _RunProgress(not json_, "run") as prog:
+        report, rc = launch(
+            RunOptions(
+                scenario=sc,
+                policy=policy,
+                clock=clock,
+                transport=transport,
+                duration_s=duration,
+                out_dir=out,
+                lockstep_timeout_s=lockstep_timeout,
+                io_priority=io_priority,
+            ),
+            echo=None if json_ else typer.echo,
+            progress=prog.update if prog.enabled else None,
+        )
     if json_:
         typer.echo(json.dumps(report, indent=2))
     else:
@@ -430,6 +540,41 @@ def run(
 
         typer.echo(format_summary(report))
     raise typer.Exit(rc)
+
+
+class _RunProgress:
+    """A live line on stderr for a run (simulated time, feet on the ground, steps); only on a terminal."""
+
+    def __init__(self, enabled: bool, label: str) -> None:
+        self.enabled = enabled and sys.stderr.isatty()
+        self._label = label
+        self._prog: Any = None
+        self._task: Any = None
+
+    def __enter__(self) -> _RunProgress:
+        if self.enabled:
+            from rich.console import Console
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._prog = Progress(
+                TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
+                TimeElapsedColumn(), console=Console(stderr=True), transient=True,
+            )
+            self._prog.__enter__()
+            self._task = self._prog.add_task(self._label, total=None, info="starting")
+        return self
+
+    def update(self, pr: Any) -> None:
+        if self._prog is None:
+            return
+        info = f"t {pr.t_s:6.2f} / {pr.duration_s:.2f} s  {pr.support or '-':8s} steps {pr.steps}"
+        if pr.damping:
+            info += "  damped"
+        self._prog.update(self._task, total=pr.duration_s, completed=pr.t_s, info=info)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._prog is not None:
+            self._prog.__exit__(None, None, None)
 
 
 def _collect_config(pair: str, duration: float, segment: float, displacement: float, ramp: float, seed: int) -> Any:
@@ -443,6 +588,15 @@ def _collect_config(pair: str, duration: float, segment: float, displacement: fl
         )
     except CollectError as exc:
         _fail(str(exc))
+
+
+def _round(v: Any, digits: int = 3) -> Any:
+    """Figures for a person: floats (also inside lists) rounded to ``digits`` decimals."""
+    if isinstance(v, float):
+        return round(v, digits)
+    if isinstance(v, list | tuple):
+        return [_round(x, digits) for x in v]
+    return v
 
 
 @app.command()
@@ -467,7 +621,11 @@ def collect(
     set_: SetOpt = None,
     json_: JsonOpt = False,
 ) -> None:
-    """Teacher (VBL-QP) run on one diagonal that records the imitation dataset into OUT/run.mcap."""
+    """Teacher (VBL-QP) run on one diagonal that records the imitation dataset into OUT/run.mcap.
+
+    On a terminal a progress line shows simulated time, the feet on the ground and the steps so far (nothing
+    under --json). Exit codes: 0 every sample recorded and the robot did not fall, 1 otherwise, 2 bad arguments.
+    """
     import dataclasses
 
     _check_choice("--clock", clock, ("lockstep", "realtime"))
@@ -499,11 +657,13 @@ def collect(
         "--collect", pair, "--collect-duration", repr(duration), "--collect-segment", repr(segment),
         "--collect-displacement", repr(displacement), "--collect-ramp", repr(ramp),
     )
-    report, rc = launch(
-        RunOptions(scenario=sc, policy="vbl", clock=clock, duration_s=total, out_dir=out_dir,
-                   extra_controller_args=args, plots=plots),
-        echo=None if json_ else typer.echo,
-    )
+    with _RunProgress(not json_, f"collect {pair}") as prog:
+        report, rc = launch(
+            RunOptions(scenario=sc, policy="vbl", clock=clock, duration_s=total, out_dir=out_dir,
+                       extra_controller_args=args, plots=plots),
+            echo=None if json_ else typer.echo,
+            progress=prog.update if prog.enabled else None,
+        )
     summary_file = out_dir / "controller_summary.json"
     col: dict[str, Any] = {}
     if summary_file.is_file():
@@ -540,8 +700,8 @@ def collect(
             )
         typer.echo(
             f"collect: {result['samples']} of {cc.n_samples} samples in {result['segments']} segments; "
-            f"along the line {result['along_line_m']} m, height {result['dz_m']} m; fell: {fell}; "
-            f"wall {result['wall_s']} s"
+            f"along the line {_round(result['along_line_m'])} m, height {_round(result['dz_m'])} m; "
+            f"fell: {fell}; wall {_round(result['wall_s'], 1)} s"
         )
     if rc == 0 and (fell or not complete):
         if not json_:
@@ -646,7 +806,7 @@ def bench(
 
 @app.command()
 def replay(
-    log: Annotated[Path, typer.Argument(help="A controller log (run.mcap) written by `ultraslow run`.")],
+    log: Annotated[Path, typer.Argument(help="A run folder of `ultraslow run`, or its controller log (run.mcap).")],
     policy: Annotated[
         str | None,
         typer.Option("--policy", help="Replay through another policy (stand, vbl, nn); default: the logged one."),
@@ -660,6 +820,7 @@ def replay(
 
     if policy is not None:
         _check_choice("--policy", policy, POLICIES)
+    log = _log_file(log, "LOG")
     try:
         res = do_replay(log, policy)
     except LogError as exc:
@@ -684,7 +845,10 @@ def replay(
 
 @app.command()
 def train(
-    logs: Annotated[list[Path], typer.Argument(help="Collect logs (run.mcap from `ultraslow collect`), any number.")],
+    logs: Annotated[
+        list[Path],
+        typer.Argument(help="Folders of `ultraslow collect` (or their run.mcap files), any number."),
+    ],
     pair: Annotated[str, typer.Option("--pair", help="Support diagonal: lfrh (FL+RR) or rflh (FR+RL).")],
     out: Annotated[Path, typer.Option("--out", help="Folder for <pair>.npz, <pair>_train_log.json, the plot.")] = Path(
         "models"
@@ -701,6 +865,7 @@ def train(
     from go2.constants import PAIRS
 
     _check_choice("--pair", pair, tuple(PAIRS))
+    logs = [_log_file(p, "LOGS") for p in logs]
     import yaml
 
     from trainer.config import TrainConfig
