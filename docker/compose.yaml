@@ -1,18 +1,24 @@
-# ultraslow on Docker Compose: Zenoh router, simulator, controller, trainer.
+# ultraslow on Docker Compose: simulator, controller, teacher data collection, trainer, router.
 #
-#   docker compose -f docker/compose.yaml up --build sim controller    # one run, 60 s realtime
+#   docker compose -f docker/compose.yaml up --build sim controller    # one 60 s realtime run; returns when both end
 #   docker compose -f docker/compose.yaml run --rm controller ultraslow report /runs/compose
-#   docker compose -f docker/compose.yaml --profile train run --rm trainer
+#   docker compose -f docker/compose.yaml --profile train up collect trainer   # teacher data, then training
 #   docker compose -f docker/compose.yaml --profile can up sim-can controller-can   # real can0
 #
-# Zenoh topology (the CLI speaks peer mode only): the simulator listens on its own
-# container's port 7447, the router connects to it and listens on 7447 (published on the
-# host, so other hosts' controllers or tools can join), the controller connects to the
-# router. docs/deployment.md has the two-host and CAN set-ups. Variables: ROUTER_HOST
-# (controller's router, default zenoh-router), SIM_HOST and CAN_CHANNEL (CAN profile). Run folders live in the
-# named volume `runs` (truth.mcap from the simulator, run.mcap from the controller).
+# Zenoh topology: the simulator listens on its container's port 7447 (peer mode) and the
+# controller connects to it (ZENOH_PEER, default sim). The router (profile router) is for more
+# hosts: it connects to the simulator and listens on the host's port 7447; set
+# ZENOH_PEER=zenoh-router to send the controller through it (`--zenoh-mode client` against the
+# router also works). docs/deployment.md has the two-host and CAN set-ups. Run folders live in
+# the named volume `runs` (truth.mcap from the simulator, run.mcap from the controller).
 #
-# tests/test_docker.py parses this file and runs the sim and controller command lines.
+# Images: `docker build` needs the internet (Debian packages and PyPI) unless it is given a
+# wheel folder: docker/fetch-wheels.sh fills one, and
+#   docker build -f docker/Dockerfile --build-arg OFFLINE=1 --build-context wheels=docker/wheels \
+#       --target runtime -t ultraslow:runtime .
+# builds with no network (the base image python:3.11-slim must already be on the host).
+#
+# tests/test_docker.py parses this file and runs every service's command line outside a container.
 
 name: ultraslow
 
@@ -40,6 +46,7 @@ x-runtime: &runtime
 services:
   zenoh-router:
     image: eclipse/zenoh:1.10.2        # same Zenoh release as eclipse-zenoh in constraints.txt
+    profiles: [router]                 # not part of `up sim controller`: a router never exits
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
       - ./zenoh-router.json5:/etc/zenoh/router.json5:ro
@@ -48,7 +55,7 @@ services:
     environment:
       RUST_LOG: info
     networks: [go2net]
-    restart: unless-stopped
+    restart: "no"
 
   sim:
     <<: *runtime
@@ -72,7 +79,6 @@ services:
     volumes:
       - runs:/runs
     networks: [go2net]
-    depends_on: [zenoh-router]
 
   controller:
     <<: *runtime
@@ -86,7 +92,7 @@ services:
       - --duration
       - "60"
       - --endpoint
-      - tcp/${ROUTER_HOST:-zenoh-router}:7447
+      - tcp/${ZENOH_PEER:-sim}:7447
       - --prefix
       - go2
       - --connect-timeout
@@ -96,7 +102,25 @@ services:
     volumes:
       - runs:/runs
     networks: [go2net]
-    depends_on: [zenoh-router, sim]
+    depends_on: [sim]
+
+  # Teacher data for the trainer: a lockstep VBL-QP run on one diagonal (both processes in this
+  # container, on its loopback), 180 s of two-leg samples into /runs/collect-lfrh/run.mcap.
+  collect:
+    <<: *runtime
+    profiles: [train]
+    command:
+      - ultraslow
+      - collect
+      - --pair
+      - lfrh
+      - --duration
+      - "180"
+      - --out
+      - /runs/collect-lfrh
+    volumes:
+      - runs:/runs
+    network_mode: none
 
   trainer:
     image: ultraslow:trainer
@@ -119,6 +143,9 @@ services:
       - models:/models
     network_mode: none         # offline: logs in, weights and certificate out
     restart: "no"
+    depends_on:
+      collect:
+        condition: service_completed_successfully
 
   # CAN variant: motor frames on a real SocketCAN bus (bring it up on each host first:
   # `ip link set can0 up type can bitrate 1000000`). SocketCAN interfaces belong to a network

@@ -1,10 +1,13 @@
 """docker/: the compose file, the Dockerfile and the router config, checked without a Docker engine.
 
 The compose file is parsed with PyYAML; every ``ultraslow`` command line in it is checked
-against the CLI (``--help`` and click's own parser), and the sim and controller command
-lines are then run as they are, outside a container: container addresses become free
-loopback ports, volumes become temporary folders, ``--duration`` becomes short, and the
-router is a Zenoh router session opened from ``docker/zenoh-router.json5`` itself.
+against the CLI (``--help`` and click's own parser), and every service's command line is then
+run as it is, outside a container: container addresses become free loopback ports, volumes
+become temporary folders, ``--duration`` becomes short, and the router is a Zenoh router
+session opened from ``docker/zenoh-router.json5`` itself. The collect and train chain runs
+whole in the slow suite; its short version runs collect and checks that ``train`` takes the
+folder collect wrote. The Dockerfile's offline install is the same pip commands, run here
+against a wheel folder (tests/test_docker.py::test_offline_install_from_a_wheel_folder, slow).
 """
 
 from __future__ import annotations
@@ -35,9 +38,10 @@ DOCKER = REPO / "docker"
 COMPOSE = DOCKER / "compose.yaml"
 DOCKERFILE = DOCKER / "Dockerfile"
 ROUTER_CONFIG = DOCKER / "zenoh-router.json5"
-EXPECTED_SERVICES = {"zenoh-router", "sim", "controller", "trainer"}
-ROLE_OF = {"sim": "sim", "controller": "controller", "trainer": "train"}
+EXPECTED_SERVICES = {"zenoh-router", "sim", "controller", "collect", "trainer"}
+ROLE_OF = {"sim": "sim", "controller": "controller", "collect": "collect", "trainer": "train"}
 RUN_S = 2.0  # simulated seconds of each translated run
+ROUTER_ENV = {"ZENOH_PEER": "zenoh-router"}  # the controller through the router (profile router)
 _VAR = re.compile(r"\$\{(\w+)(:?-)?([^}]*)\}")
 _ENDPOINT = re.compile(r"tcp/(\[[^\]]*\]|[^:/\[\]]+):(\d+)")
 
@@ -47,10 +51,12 @@ def _compose() -> dict[str, Any]:
     return yaml.safe_load(COMPOSE.read_text())
 
 
-def _interpolate(text: str) -> str:
-    """Compose's ``${VAR:-default}`` with the defaults (a variable without one is an error)."""
+def _interpolate(text: str, env: dict[str, str] | None = None) -> str:
+    """Compose's ``${VAR:-default}`` with ``env``, else the defaults (a variable without one is an error)."""
 
     def sub(m: re.Match[str]) -> str:
+        if env and m.group(1) in env:
+            return env[m.group(1)]
         if m.group(2) is None:
             raise AssertionError(f"compose variable ${{{m.group(1)}}} has no default: write ${{{m.group(1)}:-value}}")
         return m.group(3)
@@ -58,10 +64,10 @@ def _interpolate(text: str) -> str:
     return _VAR.sub(sub, text)
 
 
-def _command(svc: dict[str, Any]) -> list[str]:
+def _command(svc: dict[str, Any], env: dict[str, str] | None = None) -> list[str]:
     cmd = svc.get("command")
     assert isinstance(cmd, list) and all(isinstance(a, str) for a in cmd), f"command must be a list of strings: {cmd!r}"
-    return [_interpolate(a) for a in cmd]
+    return [_interpolate(a, env) for a in cmd]
 
 
 def _ultraslow_services() -> list[str]:
@@ -145,12 +151,20 @@ def _pin(package: str) -> str:
 def test_expected_services_exist_with_their_commands() -> None:
     services = _compose()["services"]
     assert EXPECTED_SERVICES <= services.keys(), f"missing: {EXPECTED_SERVICES - services.keys()}"
-    for name in ("sim", "controller", "trainer"):
+    for name in ("sim", "controller", "collect", "trainer"):
         cmd = _command(services[name])
         assert cmd[:2] == ["ultraslow", ROLE_OF[name]], f"{name}: {cmd}"
+    # `up sim controller` returns when both end: nothing it starts runs for ever.
+    assert "router" in services["zenoh-router"].get("profiles", [])
+    assert "zenoh-router" not in (services["controller"].get("depends_on") or [])
+    assert "zenoh-router" not in (services["sim"].get("depends_on") or [])
+    # The trainer trains on what the collect service writes, after it finished.
+    collect_out = _option(_command(services["collect"]), "--out")
+    assert _command(services["trainer"])[2] == collect_out
+    assert services["trainer"]["depends_on"]["collect"]["condition"] == "service_completed_successfully"
     assert services["zenoh-router"].get("command"), "the router needs its config file on the command line"
     # The control processes may raise their Zenoh I/O threads to SCHED_FIFO (--io-priority).
-    for name in ("sim", "controller", "sim-can", "controller-can"):
+    for name in ("sim", "controller", "collect", "sim-can", "controller-can"):
         assert "SYS_NICE" in services[name].get("cap_add", []), name
         assert services[name].get("ulimits", {}).get("rtprio", 0) >= 10, name
 
@@ -205,7 +219,7 @@ def test_dockerfile_pins_installs_and_keeps_torch_out_of_the_runtime() -> None:
     assert "torch" not in runtime_text.replace("find_spec('torch')", ""), "the runtime image must not install torch"
     assert "[train]" not in runtime_text
     trainer_text = " ".join(stages["trainer"]["lines"])
-    assert f"torch=={_pin('torch')}" in trainer_text and ".[train]" in trainer_text
+    assert f"torch=={_pin('torch')}" in trainer_text and "requirements.py pyproject.toml train" in trainer_text
     assert "download.pytorch.org/whl/cpu" in DOCKERFILE.read_text()
     for name in ("sim", "controller"):
         assert _compose()["services"][name]["build"]["target"] == "runtime"
@@ -220,7 +234,7 @@ def test_router_config_is_a_valid_zenoh_router_config_and_matches_the_services()
     connect = json.loads(conf.get_json("connect/endpoints"))
     services = _compose()["services"]
     sim_ep = _option(_command(services["sim"]), "--endpoint")
-    ctl_ep = _option(_command(services["controller"]), "--endpoint")
+    ctl_ep = _option(_command(services["controller"], ROUTER_ENV), "--endpoint")
     assert sim_ep is not None and ctl_ep is not None
     sim_port = _ENDPOINT.fullmatch(sim_ep).group(2)  # type: ignore[union-attr]
     assert f"tcp/sim:{sim_port}" in connect, f"router must connect to the simulator's listener {sim_ep}: {connect}"
@@ -254,11 +268,13 @@ def test_service_command_is_a_real_command_with_accepted_options(service: str) -
 class _Translator:
     """Container addresses -> free loopback ports, volume targets -> folders under ``root``."""
 
-    def __init__(self, services: dict[str, Any], names: list[str], root: Path) -> None:
-        self.services, self.root = services, root
+    def __init__(
+        self, services: dict[str, Any], names: list[str], root: Path, env: dict[str, str] | None = None
+    ) -> None:
+        self.services, self.root, self.env = services, root, env
         self.ports: dict[tuple[str, int], int] = {}
         for name in names:
-            ep = _option(_command(services[name]), "--endpoint")
+            ep = _option(_command(services[name], env), "--endpoint")
             m = _ENDPOINT.fullmatch(ep or "")
             if m and m.group(1) in ("0.0.0.0", "[::]"):
                 self.listen(name, int(m.group(2)), host_network=services[name].get("network_mode") == "host")
@@ -282,15 +298,17 @@ class _Translator:
         svc = self.services[name]
         mounts = {v.split(":")[1]: self.root / v.split(":")[0] for v in svc.get("volumes") or []}
         out = []
-        for a in _command(svc):
+        for a in _command(svc, self.env):
             if _ENDPOINT.fullmatch(a):
                 a = self.endpoint(name, a)
             for target, folder in mounts.items():
                 if a == target or a.startswith(target + "/"):
                     a = str(folder) + a[len(target):]
             out.append(a)
-        out = _replace_option(out, "--duration", str(RUN_S))
-        out = _replace_option(out, "--connect-timeout", "60")
+        if "--duration" in out:
+            out = _replace_option(out, "--duration", str(RUN_S))
+        if "--connect-timeout" in out:
+            out = _replace_option(out, "--connect-timeout", "60")
         if _option(out, "--transport") == "can":
             # No can0 here: the same frames over python-can's udp_multicast bus, a group of our own.
             out = _replace_option(out, "--can-interface", "udp_multicast")
@@ -333,9 +351,19 @@ def _check_logs(sim_out: Path, ctl_out: Path) -> None:
     assert json.loads((ctl_out / "controller_summary.json").read_text())["ticks"] > 0
 
 
-def test_compose_sim_and_controller_run_through_the_router(tmp_path: Path) -> None:
+def test_compose_sim_and_controller_run_and_end(tmp_path: Path) -> None:
+    """`up sim controller`: the controller dials the simulator; both end on their own."""
     services = _compose()["services"]
     tr = _Translator(services, ["sim", "controller"], tmp_path)
+    _, ctl_cmd, sim_out, ctl_out = _run_pair(tr, "sim", "controller", "unused")
+    assert _option(ctl_cmd, "--endpoint") == tr.endpoint("sim", "tcp/0.0.0.0:7447")
+    assert sim_out == ctl_out == tmp_path / "runs" / "compose"
+    _check_logs(sim_out, ctl_out)
+
+
+def test_compose_sim_and_controller_run_through_the_router(tmp_path: Path) -> None:
+    services = _compose()["services"]
+    tr = _Translator(services, ["sim", "controller"], tmp_path, ROUTER_ENV)
     conf = zenoh.Config.from_file(str(ROUTER_CONFIG))
     router_port = tr.listen("zenoh-router", int(json.loads(conf.get_json("listen/endpoints"))[0].rsplit(":", 1)[1]))
     conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{router_port}"]))
@@ -375,3 +403,67 @@ def test_compose_can_profile_command_lines_run(tmp_path: Path) -> None:
     channel = "239.74.163." + str(2 + (os.getpid() + 97) % 250)
     _, _, sim_out, ctl_out = _run_pair(tr, "sim-can", "controller-can", channel)
     _check_logs(sim_out, ctl_out)
+
+
+def _collect_then_train(tmp_path: Path, short: bool) -> None:
+    services = _compose()["services"]
+    tr = _Translator(services, ["collect", "trainer"], tmp_path)
+    collect = tr.command("collect", "unused")
+    collect = _replace_option(collect, "--duration", "3" if short else "6")
+    collect += ["--segment", "3", "--set", "gait.settle_s=2.0", "--no-plots"]
+    exe = _ultraslow_exe()
+    res = subprocess.run([*exe, *collect[1:], "--json"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    folder = Path(_option(collect, "--out") or "")
+    assert (folder / "run.mcap").is_file()
+    train = tr.command("trainer", "unused")
+    assert Path(train[2]) == folder, (train, folder)  # the trainer reads what collect wrote
+    if short:
+        # `train` takes the folder (no "no such file"): a config error is the first thing it meets.
+        bad = [*exe, *train[1:], "--set", "pretrain_epochs=-1"]
+        res = subprocess.run(bad, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 2 and "pretrain_epochs" in res.stderr, res.stderr[-2000:]
+        assert "no such file" not in res.stderr and "holds no run.mcap" not in res.stderr
+        return
+    small = ["--set", "pretrain_epochs=40", "--set", "patience=10", "--set", "admm_epochs=2", "--set", "max_iter=2",
+             "--set", "min_iter=2", "--set", "n_verify=500", "--set", "val_fraction=0.2"]
+    res = subprocess.run([*exe, *train[1:], *small], cwd=tmp_path, capture_output=True, text=True, timeout=1800)
+    assert res.returncode in (0, 1), res.stdout[-2000:] + res.stderr[-2000:]
+    out = Path(_option(train, "--out") or "")
+    assert (out / "lfrh.npz").is_file(), sorted(p.name for p in out.iterdir())
+
+
+def test_compose_collect_writes_what_the_trainer_reads(tmp_path: Path) -> None:
+    _collect_then_train(tmp_path, short=True)
+
+
+@pytest.mark.slow
+def test_compose_collect_then_train(tmp_path: Path) -> None:
+    _collect_then_train(tmp_path, short=False)
+
+
+@pytest.mark.slow
+def test_offline_install_from_a_wheel_folder(tmp_path: Path) -> None:
+    """The Dockerfile's install steps, run against a wheel folder with every index switched off (as
+    `docker build --build-arg OFFLINE=1 --build-context wheels=DIR` does): a fresh venv gets the
+    runtime dependencies from the folder, then the project without build isolation."""
+    wheels = Path(os.environ.get("ULTRASLOW_WHEELS", ""))
+    if not wheels.is_dir():
+        pytest.skip("set ULTRASLOW_WHEELS to a folder filled by docker/fetch-wheels.sh")
+    venv = tmp_path / "v"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    pip = [str(venv / "bin" / "python"), "-m", "pip"]
+    env = dict(os.environ, PIP_NO_INDEX="1", PIP_FIND_LINKS=str(wheels), PIP_CONFIG_FILE=os.devnull)
+    req = tmp_path / "requirements.txt"
+    req.write_text(subprocess.run([sys.executable, str(DOCKER / "requirements.py"), str(REPO / "pyproject.toml")],
+                                  capture_output=True, text=True, check=True).stdout)
+    steps = [
+        [*pip, "install", "-q", "-c", str(REPO / "constraints.txt"), "-r", str(req), "setuptools>=68"],
+        [*pip, "install", "-q", "-c", str(REPO / "constraints.txt"), "--no-deps", "--no-build-isolation", str(REPO)],
+    ]
+    for step in steps:
+        res = subprocess.run(step, env=env, capture_output=True, text=True, timeout=1200, cwd=tmp_path)
+        assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    res = subprocess.run([str(venv / "bin" / "ultraslow"), "scenarios"], capture_output=True, text=True, timeout=120,
+                         cwd=tmp_path)
+    assert res.returncode == 0 and "balance" in res.stdout, res.stderr
