@@ -61,6 +61,8 @@ def test_lockstep_run_ends_soon_after_the_controller_is_killed(tmp_path: Path) -
     assert rep["outcome"].startswith("controller lost at t = ")
     assert "killed by SIGKILL" in rep["outcome"] and "watchdog" in rep["outcome"]
     assert rep["processes"]["controller"]["pid"] == pid
+    ctl_log = (out / "controller.log").read_text().splitlines()
+    assert ctl_log[0].startswith("$ ultraslow controller") and "killed by SIGKILL" in ctl_log[-1]
     assert rep["policy"] == "vbl" and rep["tick_latency_us_p50"] is not None  # from the log's /timing
     assert "outcome" in stdout and "controller lost" in stdout.split("outcome", 1)[1].splitlines()[0]
     # Both logs open with the mcap library's own reader, in log-time order.

@@ -171,6 +171,9 @@ def launch(
     t0 = time.monotonic()
     duration = opts.duration_s if opts.duration_s is not None else sc.duration_s
     with open(out / "sim.log", "wb") as sim_log, open(out / "controller.log", "wb") as ctl_log:
+        for log, cmd in ((sim_log, sim_cmd), (ctl_log, ctl_cmd)):
+            log.write(("$ ultraslow " + " ".join(cmd[3:]) + "\n").encode())  # the process's own output follows
+            log.flush()
         sim_p = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT, env=env)
         ctl_p = subprocess.Popen(ctl_cmd, stdout=ctl_log, stderr=subprocess.STDOUT, env=env)
         pids = {"sim": sim_p.pid, "controller": ctl_p.pid}
@@ -235,6 +238,10 @@ def launch(
         echo(f"run: simulator {describe_exit(sim_p.returncode)} (see {out / 'sim.log'})")
     if echo and ctl_died_first is None and ctl_p.returncode not in (0, None) and not interrupted:
         echo(f"run: controller {describe_exit(ctl_p.returncode)} (see {out / 'controller.log'})")
+    for name, p in (("sim", sim_p), ("controller", ctl_p)):
+        if p.returncode not in (0, None):
+            with open(out / f"{name}.log", "ab") as f:
+                f.write(f"run: the {name} process {describe_exit(p.returncode)}\n".encode())
     processes = {
         "sim": {"pid": sim_p.pid, "exit": describe_exit(sim_p.returncode), "returncode": sim_p.returncode},
         "controller": {"pid": ctl_p.pid, "exit": describe_exit(ctl_p.returncode), "returncode": ctl_p.returncode},
