@@ -21,6 +21,10 @@ demo: install
 	$(BIN)/ultraslow run --scenario pegs --policy nn --out runs/demo
 	@echo "demo: report and plots in runs/demo (report.json, trajectories_3d.png, com_error.png, placement.png)"
 
+# The README's picture: the CoM and feet of the last `make demo` (about 100 kB).
+docs/demo.png: runs/demo/trajectories_3d.png
+	cp runs/demo/trajectories_3d.png docs/demo.png
+
 test: install
 	$(BIN)/python -m pytest -q
 

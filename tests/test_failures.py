@@ -422,3 +422,49 @@ def test_run_shows_progress_on_a_terminal_and_nothing_under_json(tmp_path: Path)
     quiet = in_tty("--json")
     assert "/ 0.60 s" not in quiet and "steps 0" not in quiet
     assert json.loads(quiet[quiet.index("{"):])["fell"] is False
+
+
+# ---- 9. measured tables live in docs written by their command -------------------------------------
+
+
+def test_sweep_gait_writes_its_doc_headed_by_command_commit_and_date(monkeypatch: pytest.MonkeyPatch,
+                                                                     tmp_path: Path) -> None:
+    import tools.sweep
+    from tools.cli import app
+    from tools.docs import commit
+
+    def fake(cfg, on_start=None, on_done=None):  # type: ignore[no-untyped-def]
+        rows = [{"variant": "seed0", "policy": "vbl", "pass": True, "failed": [], "rc": 0, "run_dir": "x"}]
+        return {"rows": rows, "table_md": "| variant | policy |\n|---|---|\n| seed0 | vbl |"}
+
+    monkeypatch.setattr(tools.sweep, "sweep_gait", fake)
+    monkeypatch.setattr(sys, "argv", ["ultraslow", "sweep-gait", "--policies", "vbl", "--doc", "d.md"])
+    doc = tmp_path / "docs" / "gait.md"
+    res = CliRunner().invoke(app, ["sweep-gait", "--policies", "vbl", "--out", str(tmp_path / "o"),
+                                   "--doc", str(doc)])
+    assert res.exit_code == 0, res.output
+    lines = doc.read_text().splitlines()
+    assert lines[0].startswith("# Gait sweep")
+    assert lines[2].startswith("Command: `ultraslow sweep-gait --policies vbl --doc d.md` · commit ")
+    assert commit().split("+")[0] in lines[2] and time.strftime("%Y-%m-%d", time.gmtime()) in lines[2]
+    assert "| seed0 | vbl |" in doc.read_text() and "1 of 1 runs pass." in doc.read_text()
+
+
+def test_readme_is_a_manual_without_measurement_history() -> None:
+    import re
+
+    text = (REPO / "README.md").read_text()
+    lines = text.splitlines()
+    assert len(lines) <= 200, len(lines)
+    assert "make demo" in "\n".join(lines[:8]) and "make test" in "\n".join(lines[:8])
+    for doc in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]:
+        body = doc.read_text()
+        assert not re.search(r"\bsessions?\b", body, re.IGNORECASE), doc
+        assert not re.search(r"\b(first|second|third|fourth|fifth) (session|spell|try)\b", body), doc
+    for link in re.findall(r"\]\((docs/[^)#]+)", text):
+        assert (REPO / link).is_file() or link == "docs/performance.md", link
+    # every measured doc says which command, commit and date produced it
+    for doc in sorted((REPO / "docs").glob("*.md")):
+        body = doc.read_text()
+        if "|---" in body and doc.name not in ("deployment.md", "wire-safety.md", "cli.md"):
+            assert re.search(r"^Command: `ultraslow [^`]+` · commit [0-9a-f]{7}", body, re.MULTILINE), doc

@@ -379,6 +379,7 @@ def test_sweep_gait_runs_jobs_in_parallel_threads(tmp_path: Path) -> None:
     out = tmp_path / "jobs"
     res = _cli("sweep-gait", "--policies", "stand", "--variant", "a:seed=1", "--variant", "b:seed=2",
                "--duration", "0.5", "--jobs", "2", "--out", str(out), timeout=300)
-    assert res.returncode == 0, res.stdout + res.stderr
+    # Both runs ran (rc 0) but 0.5 s of standing misses the course's targets: the sweep exits 1.
+    assert res.returncode == 1, res.stdout + res.stderr
     rows = json.loads((out / "sweep.json").read_text())["rows"]
     assert sorted(r["variant"] for r in rows) == ["a", "b"] and all(r["rc"] == 0 for r in rows)

@@ -181,6 +181,16 @@ ZenohModeOpt = Annotated[
 ]
 
 
+DocOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--doc",
+        help="Also write the result table to this markdown file, headed by the command, the commit and the date "
+        "(e.g. docs/gait-sweep.md).",
+    ),
+]
+
+
 def _fail(msg: str) -> NoReturn:
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(2)
@@ -992,6 +1002,7 @@ def sweep_push(
             "--out", help="Sweep folder (each trial's run folder and sweep.json); default runs/sweep-push-<time>."
         ),
     ] = None,
+    doc: DocOpt = None,
     json_: JsonOpt = False,
 ) -> None:
     """Largest push [N] the policy survives on two legs, per direction, by bisection over lockstep balance runs."""
@@ -1041,6 +1052,10 @@ def sweep_push(
             typer.echo(f"sweep-push: interrupted; trials so far in {out_dir / 'sweep.json'}", err=True)
             raise typer.Exit(130) from None
         prog.update(task, completed=per_dir * len(dirs), description="sweep-push done")
+    if doc is not None:
+        from tools.docs import write_doc
+
+        write_doc(doc, f"Push sweep: policy {policy}, pair {pair}", sys.argv[1:], format_push_result(res))
     if json_:
         typer.echo(json.dumps(res, indent=2))
     else:
@@ -1071,6 +1086,7 @@ def sweep_gait(
         Path | None,
         typer.Option("--out", help="Sweep folder (run folders, sweep.json, table.md); default runs/sweep-gait-<time>."),
     ] = None,
+    doc: DocOpt = None,
     json_: JsonOpt = False,
 ) -> None:
     """Matrix of course runs (variants x policies): a markdown table of the metrics against the targets.
@@ -1112,6 +1128,12 @@ def sweep_gait(
             typer.echo(f"sweep-gait: interrupted; runs so far in {out_dir / 'sweep.json'}", err=True)
             raise typer.Exit(130) from None
         prog.update(task, description="sweep-gait done")
+    if doc is not None:
+        from tools.docs import write_doc
+
+        n_pass = sum(1 for r in res["rows"] if r.get("pass"))
+        write_doc(doc, f"Gait sweep: the {scenario} course", sys.argv[1:],
+                  res["table_md"] + f"\n\n{n_pass} of {len(res['rows'])} runs pass.")
     if json_:
         typer.echo(json.dumps(res, indent=2))
     else:
