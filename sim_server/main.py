@@ -151,11 +151,11 @@ def run_sim(opts: SimOptions) -> SimResult:
     old_usr1: Any = None
     # States the controller will get: all of them, or with state_faults those the injector delivers
     # whole; awaited[0] is the seq of the newest one, whose answer the lockstep waits for.
-    state_inj = (
-        FaultInjector(fault_config_for(sc.faults, seed=sc.seed + 2))
-        if opts.state_faults and opts.clock == "lockstep"
-        else None
+    state_cfg = fault_config_for(sc.faults, seed=sc.seed + 2)
+    any_fault = state_cfg.drop_rate or state_cfg.corrupt_rate or state_cfg.latency_ms or state_cfg.jitter_ms or (
+        state_cfg.outage_at_s is not None and state_cfg.outage_ms
     )
+    state_inj = FaultInjector(state_cfg) if opts.state_faults and opts.clock == "lockstep" and any_fault else None
     awaited = [0]
     try:
         last_footholds_t = -1.0

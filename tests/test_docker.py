@@ -433,16 +433,19 @@ def _collect_then_train(tmp_path: Path, short: bool) -> None:
     assert (out / "lfrh.npz").is_file(), sorted(p.name for p in out.iterdir())
 
 
+@pytest.mark.timeout(900)
 def test_compose_collect_writes_what_the_trainer_reads(tmp_path: Path) -> None:
     _collect_then_train(tmp_path, short=True)
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_compose_collect_then_train(tmp_path: Path) -> None:
     _collect_then_train(tmp_path, short=False)
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_offline_install_from_a_wheel_folder(tmp_path: Path) -> None:
     """The Dockerfile's install steps, run against a wheel folder with every index switched off (as
     `docker build --build-arg OFFLINE=1 --build-context wheels=DIR` does): a fresh venv gets the

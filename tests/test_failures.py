@@ -30,6 +30,7 @@ def _cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]
 # ---- 1. lockstep: a lost controller, and faults that cost simulated time only --------------------
 
 
+@pytest.mark.timeout(900)
 def test_lockstep_run_ends_soon_after_the_controller_is_killed(tmp_path: Path) -> None:
     out = tmp_path / "run"
     p = subprocess.Popen(
@@ -75,6 +76,7 @@ def test_lockstep_run_ends_soon_after_the_controller_is_killed(tmp_path: Path) -
     assert rep.get("logs_recovered") == ["run.mcap"] and rep["logs_cut"] == []
 
 
+@pytest.mark.timeout(900)
 def test_lockstep_faults_never_wait_out_a_timeout(tmp_path: Path) -> None:
     """Drop, latency and corruption on both directions in lockstep: every lost or delayed message
     costs the robot simulated time, never the wall-clock timeout (5 s here, so one would show)."""
@@ -128,6 +130,7 @@ def test_exit_code_is_zero_only_when_the_run_met_what_it_was_asked() -> None:
     assert line == "fell at t = 2.500 s (base below 0.15 m)"
 
 
+@pytest.mark.timeout(900)
 def test_run_exits_nonzero_when_the_robot_falls(tmp_path: Path) -> None:
     r = _cli(
         "run", "--scenario", "flat", "--policy", "stand", "--duration", "2.5", "--out", str(tmp_path / "fall"),
@@ -408,6 +411,7 @@ def test_train_and_replay_take_a_run_folder(tmp_path: Path) -> None:
 # ---- 5. progress on a terminal, quiet under --json -------------------------------------------------
 
 
+@pytest.mark.timeout(900)
 @pytest.mark.skipif(not Path("/usr/bin/script").exists(), reason="needs script(1) for a terminal")
 def test_run_shows_progress_on_a_terminal_and_nothing_under_json(tmp_path: Path) -> None:
     def in_tty(extra: str) -> str:
