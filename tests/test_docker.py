@@ -460,9 +460,12 @@ def test_offline_install_from_a_wheel_folder(tmp_path: Path) -> None:
     req = tmp_path / "requirements.txt"
     req.write_text(subprocess.run([sys.executable, str(DOCKER / "requirements.py"), str(REPO / "pyproject.toml")],
                                   capture_output=True, text=True, check=True).stdout)
+    src = tmp_path / "src"  # what the image copies (a build leaves build/ behind: not in the checkout)
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(".venv", "runs", ".git", "build", "*.egg-info",
+                                                               "__pycache__", "tests", "docker", "docs"))
     steps = [
         [*pip, "install", "-q", "-c", str(REPO / "constraints.txt"), "-r", str(req), "setuptools>=68"],
-        [*pip, "install", "-q", "-c", str(REPO / "constraints.txt"), "--no-deps", "--no-build-isolation", str(REPO)],
+        [*pip, "install", "-q", "-c", str(REPO / "constraints.txt"), "--no-deps", "--no-build-isolation", str(src)],
     ]
     for step in steps:
         res = subprocess.run(step, env=env, capture_output=True, text=True, timeout=1200, cwd=tmp_path)

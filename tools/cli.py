@@ -802,7 +802,7 @@ def bench(
     ] = False,
     json_: JsonOpt = False,
 ) -> None:
-    """Performance figures and ratios, measured side by side in one run (see README, Performance)."""
+    """Performance figures and ratios, measured side by side in one run (docs/performance.md)."""
     from tools.bench import BenchConfig, run_bench
 
     res = run_bench(BenchConfig(quick=quick), echo=None if json_ else lambda m: typer.echo(m, err=True))
