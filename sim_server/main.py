@@ -97,6 +97,7 @@ class SimResult:
     io_threads: dict = field(default_factory=dict)  # IoThreads.to_dict() once a controller spoke
     physics_us: list[float] = field(default_factory=list)  # [µs wall] each tick's 10 physics steps
     link_refused: dict[str, int] = field(default_factory=dict)  # messages the link refused (oversize, queue full)
+    state_injected: dict[str, int] = field(default_factory=dict)  # faults injected on the states sent
 
     def _physics_pct(self, p: float) -> float | None:
         return float(np.percentile(self.physics_us, p)) if self.physics_us else None
@@ -111,6 +112,9 @@ class SimResult:
             "frames_dropped": self.drops,
             "faults_injected": self.injected,
             "link_refused": self.link_refused,
+            # Lockstep with state_faults: the faults the simulator injected on the states it sent
+            # (what the controller's receive side would have injected); {} otherwise.
+            "state_faults_injected": self.state_injected,
             "stop_reason": self.reason,
             "controller_lost_at_s": self.controller_lost_at_s,
             "peak_rss_mb": peak_rss_mb(),
@@ -276,6 +280,7 @@ def run_sim(opts: SimOptions) -> SimResult:
             "seq_jumps_held": rx.jumps_held,
         },
         link_refused=link.rx_refused,
+        state_injected=dict(state_inj.counters) if state_inj is not None else {},
         drops=dict(rx.counts),
         injected=dict(faulty.counters),
         reason=reason,

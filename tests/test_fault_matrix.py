@@ -20,9 +20,10 @@ The short rows (drop 5 %, outage 50 ms) run by default; the others are ``slow``.
 ``PYTHONPATH=. .venv/bin/python tests/test_fault_matrix.py [out_dir [row ...]]`` to run every
 row (or the rows named) and print the matrix as a markdown table.
 
-In lockstep a lost command (or a state lost before the controller) makes the simulator wait
-its ``--lockstep-timeout`` before going on with the last command; the rows pass a short one
-(``LOCKSTEP_TIMEOUT_S``) so that lossy rows stay short in wall time.
+In lockstep the simulator injects both directions' faults (``sim --state-faults``, the
+controller ``--no-receive-faults``), so a lost or delayed message costs simulated time only:
+the rows run with the default ``--lockstep-timeout`` and record how many ticks ran it out
+(``lockstep_timeouts``, from a slow host, never from a fault).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ PY = [sys.executable, "-m", "tools.cli"]
 
 DURATION_S = 8.0  # [s] simulated: the hold is 6..10 s
 OUTAGE_AT_S = 7.0  # [s] simulated, inside the hold
-LOCKSTEP_TIMEOUT_S = 0.03  # [s wall]
+LOCKSTEP_TIMEOUT_S = 0.25  # [s wall] the default
 BASE_SETS = ("gait.settle_s=1", "gait.hold_s=4", "gait.pairs=[rflh]")
 
 
@@ -61,8 +62,7 @@ ROWS = {
         Row("drop_5", "drop 5 %", ("faults.drop_rate=0.05",)),
         Row("drop_20", "drop 20 %", ("faults.drop_rate=0.2",)),
         Row("corrupt_1", "corruption 1 %", ("faults.corrupt_rate=0.01",)),
-        # Every state waits ~3 ticks for its release, so each tick waits the lockstep timeout: keep it short.
-        Row("latency_5_2", "latency 5 ms ± 2 ms", ("faults.latency_ms=5", "faults.jitter_ms=2"), 0.005),
+        Row("latency_5_2", "latency 5 ms ± 2 ms", ("faults.latency_ms=5", "faults.jitter_ms=2")),
         Row("outage_50", "outage 50 ms", ("faults.outage_ms=50", f"faults.outage_at_s={OUTAGE_AT_S}")),
         Row("outage_500", "outage 500 ms", ("faults.outage_ms=500", f"faults.outage_at_s={OUTAGE_AT_S}")),
     )
@@ -95,11 +95,13 @@ def run_row(row: Row, out: Path, timeout_s: float = 600.0) -> dict:
         "frames_dropped_by_direction": {
             d: {k: v for k, v in kinds.items() if v} for d, kinds in rep["frames_dropped_by_direction"].items()
         },
-        "injected": {"to_sim": sim["faults_injected"], "to_controller": ctl["faults_injected"]},
+        # Lockstep runs inject the states' faults at the simulator (sim --state-faults), before sending.
+        "injected": rep["faults_injected_by_direction"],
         "fault_rules": ctl["fault_rules"],
         "fault_log": ctl["fault_log"],
         "fault_msgs": fault_msgs,
         "modes": ctl["modes"],
+        "lockstep_timeouts": sim["counters"]["lockstep_timeouts"],
     }
 
 

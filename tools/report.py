@@ -152,6 +152,13 @@ def build_report(
         "deadline_miss_rate": misses / ticks if ticks else 0.0,
         "frames_dropped": _sum_kinds(to_sim, to_ctl),
         "frames_dropped_by_direction": {"to_sim": to_sim, "to_controller": to_ctl},
+        # Injected faults by direction: commands at the simulator; states at the controller, or (lockstep
+        # runs of `ultraslow run`) at the simulator on their way out.
+        "faults_injected_by_direction": {
+            "to_sim": _field(sim_sum, "faults_injected", dict, {}, sim_src),
+            "to_controller": _field(ctl_sum, "faults_injected", dict, {}, ctl_src)
+            or _field(sim_sum, "state_faults_injected", dict, {}, sim_src),
+        },
         "policy": policy or _field(ctl_sum, "policy", str, "", ctl_src),
         "scenario": scen.get("name", ""),
         "seed": scen.get("seed"),
