@@ -33,6 +33,7 @@ import math
 import os
 import queue
 import random
+import re
 import socket
 import struct
 import subprocess
@@ -67,6 +68,8 @@ __all__ = [
     "FaultyLink",
     "KeyExprs",
     "LinkConfig",
+    "MAX_MESSAGE_BYTES",
+    "MAX_QUEUED_MESSAGES",
     "SimLink",
     "TransportError",
     "TruthListener",
@@ -74,6 +77,7 @@ __all__ = [
     "config_to_json",
     "join_record",
     "measure_rtt",
+    "raw_command_ack",
     "resolve_can_interface",
     "split_records",
     "udp_multicast_port",
@@ -95,6 +99,7 @@ _UDP_MULTICAST_DEFAULT_GROUP = "239.74.163.2"  # python-can's IPv4 default (admi
 _CAN_STALE_S = 0.05  # [s] wall: a message in progress this long without its CRC is handed over
 _CAN_RCVBUF_BYTES = 4 * 1024 * 1024  # socket receive buffer asked for (the kernel caps it)
 _FORBIDDEN_KEY_CHARS = set("*$#?") | {" "}
+_CAN_MAX_RECORDS = 64  # frames a message in progress may hold (a WIRE.md message has 14 or 18)
 
 Transport = Literal["zenoh", "can"]
 ZenohMode = Literal["peer", "client"]
@@ -214,10 +219,17 @@ class KeyExprs:
 # ==========================================================================================
 
 
+_RUST_LOCATION = re.compile(r"\s+at /\S+?\.rs:\d+\.?")
+
+
 def _one_line(exc: BaseException) -> str:
+    """The first line of an exception's text without the Rust source locations Zenoh appends."""
     text = str(exc).strip().splitlines()
     first = text[0] if text else type(exc).__name__
-    return first.split("  at /")[0].strip()  # zenoh appends the Rust source location
+    first = _RUST_LOCATION.sub("", first).strip()
+    if "Address already in use" in first:
+        first += " (another process, such as a second `ultraslow sim`, listens there: pick another --endpoint)"
+    return first
 
 
 def _zenoh_config(cfg: LinkConfig, role: Literal["sim", "client"]) -> zenoh.Config:
@@ -452,6 +464,8 @@ class CanAssembler:
             return None
         if self.in_progress:
             self.records.append(rec)  # ours, or an unknown id the decoder will count
+            if len(self.records) >= _CAN_MAX_RECORDS:  # no CRC in sight: hand it over, bounded
+                return self._hand_over_incomplete()
         else:
             self.counters["orphan"] += 1  # a frame without its header: the message is lost
         return None
@@ -679,8 +693,20 @@ def _shutdown_buses(buses: tuple[can.BusABC, ...]) -> None:
 # ==========================================================================================
 
 
+#: Largest message a link takes [bytes]: 64 records (a WIRE.md message has 14 or 18). Bigger
+#: samples are refused before they are copied (an 8 MB sample would otherwise be queued whole).
+MAX_MESSAGE_BYTES = 64 * RECORD_SIZE
+#: Messages a link queues before it refuses more (~0.5 s of traffic; a loop drains it every tick).
+MAX_QUEUED_MESSAGES = 256
+
+
 class _Link:
-    """Shared machinery: a Zenoh session always, a CAN bus in CAN mode."""
+    """Shared machinery: a Zenoh session always, a CAN bus in CAN mode.
+
+    The receive queue is bounded: a message over ``MAX_MESSAGE_BYTES`` or one that finds
+    ``MAX_QUEUED_MESSAGES`` waiting is refused and counted in ``rx_refused`` (``oversize``,
+    ``queue_full``), so a flood or a huge sample cannot grow the receiver's memory.
+    """
 
     _role: Literal["sim", "client"]
     _rx_key: str
@@ -692,17 +718,27 @@ class _Link:
         self._zenoh = _ZenohSide(cfg, self._role)
         self.keys = self._zenoh.keys
         self._rx: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self.rx_refused: dict[str, int] = {"oversize": 0, "queue_full": 0}
         self._can: _CanSide | None = None
         try:
             if cfg.transport == "can":
                 self._can = _CanSide(cfg, self._rx_header)
             else:
-                rx = self._rx
                 key = getattr(self.keys, self._rx_key)
-                self._zenoh.subscribe(key, lambda s: rx.put(s.payload.to_bytes()))
+                self._zenoh.subscribe(key, self._on_sample)
         except BaseException:
             self._zenoh.close()
             raise
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh's receive thread: queue a message, unless it is too big or the queue is full."""
+        payload = sample.payload
+        if len(payload) > MAX_MESSAGE_BYTES:
+            self.rx_refused["oversize"] += 1
+        elif self._rx.qsize() >= MAX_QUEUED_MESSAGES:
+            self.rx_refused["queue_full"] += 1
+        else:
+            self._rx.put(payload.to_bytes())
 
     # --- receive ---
     def _recv(self, timeout_s: float) -> bytes | None:
@@ -1082,12 +1118,31 @@ class FaultInjector:
         return len(self._held)
 
 
+def raw_command_ack(payload: bytes) -> int | None:
+    """The ack word of a payload whose first record is a command header, else None.
+
+    Read from the bytes as they arrived, before any injected fault: the simulator's lockstep
+    clock uses it to know that the answer to a state has reached the link (and then been
+    dropped, corrupted or delayed by :class:`FaultInjector`), so that an injected loss costs the
+    robot a tick and not a wall-clock timeout. It is never used to accept a command."""
+    if len(payload) < RECORD_SIZE:
+        return None
+    can_id, _dlc, _pad, _res0, _len8, data = _RECORD.unpack_from(payload, 0)
+    if can_id != CAN_ID_CMD_HEADER:
+        return None
+    return int(struct.unpack_from("<I", data, 4)[0])
+
+
 class FaultyLink:
     """Wraps a link's receive side with :class:`FaultInjector`; everything else passes through.
 
     clock: time base [s] for arrival and release (simulated time in lockstep, ``time.monotonic``
     in realtime). ``timeout_s`` of the receive calls is wall time. With a simulated clock a
     delayed message is released only once simulated time passes its release time.
+
+    Whatever the injector does with a message, its arrival is recorded: ``arrivals`` counts
+    them, ``last_arrival_wall`` is the ``time.monotonic()`` of the newest and ``max_raw_ack`` the
+    largest ack of a command header as it arrived (:func:`raw_command_ack`; -1 before any).
     """
 
     _POLL_S = 0.0005  # [s] wall: how often held messages are rechecked while waiting
@@ -1101,6 +1156,31 @@ class FaultyLink:
         self.cfg = cfg
         self.clock = clock
         self.injector = FaultInjector(cfg)
+        self.arrivals = 0
+        self.last_arrival_wall = time.monotonic()
+        self.max_raw_ack = -1
+
+    def _admit(self, payload: bytes) -> None:
+        self.arrivals += 1
+        self.last_arrival_wall = time.monotonic()
+        ack = raw_command_ack(payload)
+        if ack is not None and ack > self.max_raw_ack:
+            self.max_raw_ack = ack
+        self.injector.admit(payload, self.clock())
+
+    def answered(self, seq: int) -> bool:
+        """A command answering state ``seq`` (or a later one) has reached the link, whatever the
+        injected faults then did with it."""
+        return self.max_raw_ack >= seq
+
+    def wait_arrival(self, timeout_s: float) -> bool:
+        """Block up to ``timeout_s`` [s wall] for one message to reach the link and admit it to the
+        injector (it is released by :meth:`drain` once due); True if one came."""
+        got = self.link._recv(_check_timeout(timeout_s))
+        if got is None:
+            return False
+        self._admit(got)
+        return True
 
     @property
     def counters(self) -> dict[str, int]:
@@ -1109,7 +1189,7 @@ class FaultyLink:
 
     def _admit_all(self, payloads: list[bytes]) -> None:
         for p in payloads:
-            self.injector.admit(p, self.clock())
+            self._admit(p)
 
     def recv(self, timeout_s: float) -> bytes | None:
         """Next released message, or None after timeout_s [s] of wall time."""
@@ -1125,7 +1205,7 @@ class FaultyLink:
             wait = min(remaining, self._POLL_S) if self.injector.n_held else remaining
             got = self.link._recv(wait)
             if got is not None:
-                self.injector.admit(got, self.clock())
+                self._admit(got)
 
     def drain(self) -> list[bytes]:
         """Every released message pending, oldest first; never blocks."""

@@ -14,14 +14,109 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import json  # noqa: E402
 import sys  # noqa: E402
+import typing  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Annotated, Any, NoReturn  # noqa: E402
 
 import typer  # noqa: E402
+import typer.core  # noqa: E402
 
 from go2.procinfo import IO_THREAD_PRIORITY, check_io_priority  # noqa: E402
 
+
+class _ProjectError(typer._click.exceptions.ClickException):
+    """A command-line error shown in the project's style: one ``error:`` line, exit code 2."""
+
+    exit_code = 2
+
+    def show(self, file: Any = None) -> None:
+        typer.echo(f"error: {self.message}", err=True)
+
+
+def _value_of(args: list[str], hint: str) -> str | None:
+    """The raw value given for an option (``--x v`` or ``--x=v``) among the command-line args."""
+    for opt in hint.strip("'\"").split("/"):
+        opt = opt.strip().strip("'\"")
+        for i, a in enumerate(args):
+            if a == opt and i + 1 < len(args):
+                return args[i + 1]
+            if a.startswith(opt + "="):
+                return a.split("=", 1)[1]
+    return None
+
+
+#: Options whose values are one of a few words: listed in --help as [a|b|c].
+_CHOICES = {
+    "--clock": ("lockstep", "realtime"),
+    "--transport": ("zenoh", "can"),
+    "--zenoh-mode": ("peer", "client"),
+    "--can-interface": ("auto", "socketcan", "udp_multicast"),
+    "--pair": ("lfrh", "rflh"),
+    "--collect": ("lfrh", "rflh"),
+    "--direction": ("lateral", "forward", "both"),
+}
+_POLICY_CHOICES = {"sweep-push": ("vbl", "nn")}
+_TYPE_LABELS = {"float": "NUMBER", "int": "INTEGER", "str": "TEXT", "Path": "PATH", "path": "PATH"}
+
+
+def _polish_params(name: str, cmd: Any) -> None:
+    """--help labels: the choices of a few-word option, NUMBER / INTEGER / TEXT / PATH otherwise (not
+    typer's ``<str>``, ``<list[str]>``)."""
+    for p in getattr(cmd, "params", []):
+        if getattr(p, "metavar", None) is not None or getattr(p, "is_flag", False):
+            continue
+        opts = getattr(p, "opts", [])
+        choices = next((_CHOICES[o] for o in opts if o in _CHOICES), None)
+        if "--policy" in opts:
+            choices = _POLICY_CHOICES.get(name, ("stand", "vbl", "nn"))
+        if choices is not None:
+            p.metavar = "[" + "|".join(choices) + "]"
+            continue
+        ann = p.type_descriptor.annotation
+        args = typing.get_args(ann)
+        if typing.get_origin(ann) is list and args:
+            ann = args[0]
+        if p.param_type_name == "argument":
+            p.metavar = (p.name or "value").upper()  # LOGS, DIRS, MODEL ...
+            p.display_type_rich = lambda ctx: None  # the help text says what it is
+            continue
+        p.metavar = _TYPE_LABELS.get(getattr(ann, "__name__", str(ann)), "VALUE")
+
+
+class _Group(typer.core.TyperGroup):
+    """The command group, with usage errors (a bad number, an unknown option) as one ``error:`` line
+    and --help labels that say what a value is (:func:`_polish_params`)."""
+
+    def get_command(self, ctx: Any, cmd_name: str) -> Any:
+        cmd = super().get_command(ctx, cmd_name)
+        if cmd is not None:
+            _polish_params(cmd_name, cmd)
+            for sub_name, sub in getattr(cmd, "commands", {}).items():
+                _polish_params(sub_name, sub)
+        return cmd
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except typer._click.exceptions.BadParameter as exc:
+            hint = exc.param_hint if isinstance(exc.param_hint, str) else (
+                "/".join(exc.param.opts) if exc.param is not None and getattr(exc.param, "opts", None) else "value"
+            )
+            hint = hint.strip("'\"")
+            value = _value_of(sys.argv[1:] + list(getattr(ctx, "args", [])), hint)
+            what = f"{value!r} is not allowed" if value is not None else "invalid value"
+            msg = exc.message
+            if "valid integer" in msg:
+                msg = "allowed: an integer"
+            elif "valid number" in msg:
+                msg = "allowed: a number"
+            raise _ProjectError(f"{hint}: {what}; {msg} (see --help)") from None
+        except typer._click.exceptions.UsageError as exc:
+            raise _ProjectError(f"{exc.format_message()} (see --help)") from None
+
+
 app = typer.Typer(
+    cls=_Group,
     add_completion=False,
     rich_markup_mode=None,  # help texts carry units in brackets, e.g. "[s]"
     no_args_is_help=True,
@@ -86,6 +181,16 @@ ZenohModeOpt = Annotated[
 ]
 
 
+DocOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--doc",
+        help="Also write the result table to this markdown file, headed by the command, the commit and the date "
+        "(e.g. docs/gait-sweep.md).",
+    ),
+]
+
+
 def _fail(msg: str) -> NoReturn:
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(2)
@@ -105,11 +210,25 @@ def _load_scenario(scenario: str, sets: list[str] | None, seed: int | None) -> A
         _fail(str(exc))
 
 
+def _log_file(path: Path, what: str) -> Path:
+    """A controller log: the file itself, or a run folder's run.mcap."""
+    if path.is_dir():
+        if not (path / "run.mcap").is_file():
+            _fail(f"{what}: folder {str(path)!r} holds no run.mcap; allowed: a run folder or a run.mcap file")
+        return path / "run.mcap"
+    if not path.exists():
+        _fail(f"{what}: {str(path)!r}: no such file or folder; allowed: a run folder or a run.mcap file")
+    return path
+
+
 def _check_io_priority(io_priority: int) -> int:
     try:
         return check_io_priority(io_priority)
     except ValueError:
         _fail(f"--io-priority: {io_priority} is not allowed; allowed: 0 (off) to 99")
+
+
+_ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
 
 
 def _link_config(
@@ -137,10 +256,21 @@ def _link_config(
     if can_channel:
         kwargs["can_channel"] = can_channel
     if endpoint:
+        proto, _, addr = endpoint.partition("/")
+        if not proto or not addr or proto not in _ZENOH_PROTOCOLS:
+            _fail(
+                f"--endpoint: {endpoint!r} is not allowed; allowed: <protocol>/<host>:<port> like "
+                f"tcp/127.0.0.1:7447 (protocols: {', '.join(_ZENOH_PROTOCOLS)})"
+            )
         if role == "sim":
             kwargs["sim_listen"] = (endpoint,)
         kwargs["connect"] = (endpoint,)
-    return LinkConfig(**kwargs)
+    from go2.transport import TransportError
+
+    try:
+        return LinkConfig(**kwargs)
+    except TransportError as exc:
+        _fail(str(exc))
 
 
 # ---- commands --------------------------------------------------------------------------
@@ -177,31 +307,60 @@ def sim(
         float,
         typer.Option("--connect-timeout", help="Wall time to wait for the first command before giving up [s]."),
     ] = 60.0,
+    controller_lost: Annotated[
+        float,
+        typer.Option(
+            "--controller-lost",
+            help="Lockstep: wall time without any message from the controller after which it is lost and the "
+            "simulator stops (after 0.1 s of simulated time with the motors damped; SIGUSR1 does it at once) [s].",
+        ),
+    ] = 2.0,
+    state_faults: Annotated[
+        bool,
+        typer.Option(
+            "--state-faults/--no-state-faults",
+            help="Lockstep: the simulator injects the scenario's faults on the states it sends too, so it waits "
+            "only for the answers to states the controller gets (run the controller with --no-receive-faults; "
+            "`ultraslow run` does both).",
+        ),
+    ] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Folder for truth.mcap and sim_summary.json.")] = None,
     io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
-    """Run the simulator process alone (the Go2's low-level interface over Zenoh or CAN)."""
+    """Run the simulator process alone (the Go2's low-level interface over Zenoh or CAN).
+
+    Exit codes: 0 ran to the end (or stopped by a signal), 1 the controller was lost (lockstep),
+    2 bad arguments or a transport error, 3 no controller ever spoke.
+    """
     _check_choice("--clock", clock, ("lockstep", "realtime"))
+    if controller_lost <= 0:
+        _fail(f"--controller-lost: {controller_lost} must be > 0 s")
     if duration is not None and duration <= 0:
         _fail(f"--duration: {duration} must be > 0 s")
     if lockstep_timeout <= 0:
         _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
     sc = _load_scenario(scenario, set_, seed)
     link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "sim", zenoh_mode, io_priority)
+    from go2.transport import TransportError
     from sim_server.main import SimOptions, run_sim
 
-    res = run_sim(
-        SimOptions(
-            scenario=sc,
-            clock=clock,  # type: ignore[arg-type]
-            link=link,
-            duration_s=duration,
-            out_dir=out,
-            lockstep_timeout_s=lockstep_timeout,
-            connect_timeout_s=connect_timeout,
+    try:
+        res = run_sim(
+            SimOptions(
+                scenario=sc,
+                clock=clock,  # type: ignore[arg-type]
+                link=link,
+                duration_s=duration,
+                out_dir=out,
+                lockstep_timeout_s=lockstep_timeout,
+                connect_timeout_s=connect_timeout,
+                controller_lost_s=controller_lost,
+                state_faults=state_faults,
+            )
         )
-    )
+    except TransportError as exc:
+        _fail(str(exc))
     d = res.to_dict()
     typer.echo(
         json.dumps(d)
@@ -213,6 +372,10 @@ def sim(
     )
     if res.reason == "no_controller":
         raise typer.Exit(3)
+    if res.reason == "controller_lost":
+        if not json_:
+            typer.echo(f"sim: controller lost at t = {res.controller_lost_at_s:.3f} s", err=True)
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -262,6 +425,14 @@ def controller(
     collect_ramp: Annotated[
         float, typer.Option("--collect-ramp", help="With --collect: 0 steps to each target, else its ramp time [s].")
     ] = 0.0,
+    receive_faults: Annotated[
+        bool,
+        typer.Option(
+            "--receive-faults/--no-receive-faults",
+            help="Inject the scenario's faults on the states received (off when the simulator injects them: "
+            "`sim --state-faults`).",
+        ),
+    ] = True,
     io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
@@ -278,6 +449,7 @@ def controller(
                                       collect_ramp, sc.seed)
     link = _link_config(transport, prefix, endpoint, can_interface, can_channel, "controller", zenoh_mode, io_priority)
     from controller.main import ControllerOptions, run_controller
+    from go2.transport import TransportError
 
     try:
         summary = run_controller(
@@ -290,9 +462,10 @@ def controller(
                 connect_timeout_s=connect_timeout,
                 models_dir=models,
                 collect=collect_cfg,
+                faults_on_receive=receive_faults,
             )
         )
-    except ControllerError as exc:
+    except (ControllerError, TransportError) as exc:
         _fail(str(exc))
     typer.echo(
         json.dumps(summary)
@@ -330,15 +503,23 @@ def run(
         Path | None, typer.Option("--out", help="Output folder; default runs/<scenario>-<policy>-<time>.")
     ] = None,
     lockstep_timeout: Annotated[
-        float | None,
+        float,
         typer.Option(
-            "--lockstep-timeout", help="Simulator's wall time to wait for the answering command in lockstep [s]."
+            "--lockstep-timeout",
+            help="Simulator's wall time to wait for the answering command in lockstep [s] (the controller is "
+            "lost after 2 s without a message).",
         ),
-    ] = None,
+    ] = 0.25,
     io_priority: IoPriorityOpt = IO_THREAD_PRIORITY,
     json_: JsonOpt = False,
 ) -> None:
-    """Launch simulator and controller as two OS processes, supervise them, write logs and report.json."""
+    """Launch simulator and controller as two OS processes, supervise them, write logs and report.json.
+
+    On a terminal a progress line shows simulated time, the feet on the ground and the steps so far
+    (nothing but the JSON under --json). Exit codes: 0 both processes ran to the end and the robot did
+    not fall, 1 the robot fell, the controller was lost (lockstep: "controller lost at t = ... s") or a
+    process failed, 2 bad arguments, 130 interrupted.
+    """
     from controller.core import POLICIES
 
     _check_choice("--policy", policy, POLICIES)
@@ -346,7 +527,7 @@ def run(
     _check_choice("--transport", transport, ("zenoh", "can"))
     if duration is not None and duration <= 0:
         _fail(f"--duration: {duration} must be > 0 s")
-    if lockstep_timeout is not None and lockstep_timeout <= 0:
+    if lockstep_timeout <= 0:
         _fail(f"--lockstep-timeout: {lockstep_timeout} must be > 0 s")
     _check_io_priority(io_priority)
     if models is not None and policy != "nn":
@@ -356,20 +537,22 @@ def run(
     sc = _load_scenario(scenario, set_, seed)
     from tools.run import RunOptions, launch
 
-    report, rc = launch(
-        RunOptions(
-            scenario=sc,
-            policy=policy,
-            clock=clock,
-            transport=transport,
-            duration_s=duration,
-            out_dir=out,
-            lockstep_timeout_s=lockstep_timeout,
-            io_priority=io_priority,
-            extra_controller_args=() if models is None else ("--models", str(models.resolve())),
-        ),
-        echo=None if json_ else typer.echo,
-    )
+    with _RunProgress(not json_, "run") as prog:
+        report, rc = launch(
+            RunOptions(
+                scenario=sc,
+                policy=policy,
+                clock=clock,
+                transport=transport,
+                duration_s=duration,
+                out_dir=out,
+                lockstep_timeout_s=lockstep_timeout,
+                io_priority=io_priority,
+                extra_controller_args=() if models is None else ("--models", str(models.resolve())),
+            ),
+            echo=None if json_ else typer.echo,
+            progress=prog.update if prog.enabled else None,
+        )
     if json_:
         typer.echo(json.dumps(report, indent=2))
     else:
@@ -377,6 +560,41 @@ def run(
 
         typer.echo(format_summary(report))
     raise typer.Exit(rc)
+
+
+class _RunProgress:
+    """A live line on stderr for a run (simulated time, feet on the ground, steps); only on a terminal."""
+
+    def __init__(self, enabled: bool, label: str) -> None:
+        self.enabled = enabled and sys.stderr.isatty()
+        self._label = label
+        self._prog: Any = None
+        self._task: Any = None
+
+    def __enter__(self) -> _RunProgress:
+        if self.enabled:
+            from rich.console import Console
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._prog = Progress(
+                TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
+                TimeElapsedColumn(), console=Console(stderr=True), transient=True,
+            )
+            self._prog.__enter__()
+            self._task = self._prog.add_task(self._label, total=None, info="starting")
+        return self
+
+    def update(self, pr: Any) -> None:
+        if self._prog is None:
+            return
+        info = f"t {pr.t_s:6.2f} / {pr.duration_s:.2f} s  {pr.support or '-':8s} steps {pr.steps}"
+        if pr.damping:
+            info += "  damped"
+        self._prog.update(self._task, total=pr.duration_s, completed=pr.t_s, info=info)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._prog is not None:
+            self._prog.__exit__(None, None, None)
 
 
 def _collect_config(pair: str, duration: float, segment: float, displacement: float, ramp: float, seed: int) -> Any:
@@ -390,6 +608,15 @@ def _collect_config(pair: str, duration: float, segment: float, displacement: fl
         )
     except CollectError as exc:
         _fail(str(exc))
+
+
+def _round(v: Any, digits: int = 3) -> Any:
+    """Figures for a person: floats (also inside lists) rounded to ``digits`` decimals."""
+    if isinstance(v, float):
+        return round(v, digits)
+    if isinstance(v, list | tuple):
+        return [_round(x, digits) for x in v]
+    return v
 
 
 @app.command()
@@ -414,7 +641,11 @@ def collect(
     set_: SetOpt = None,
     json_: JsonOpt = False,
 ) -> None:
-    """Teacher (VBL-QP) run on one diagonal that records the imitation dataset into OUT/run.mcap."""
+    """Teacher (VBL-QP) run on one diagonal that records the imitation dataset into OUT/run.mcap.
+
+    On a terminal a progress line shows simulated time, the feet on the ground and the steps so far (nothing
+    under --json). Exit codes: 0 every sample recorded and the robot did not fall, 1 otherwise, 2 bad arguments.
+    """
     import dataclasses
 
     _check_choice("--clock", clock, ("lockstep", "realtime"))
@@ -446,11 +677,13 @@ def collect(
         "--collect", pair, "--collect-duration", repr(duration), "--collect-segment", repr(segment),
         "--collect-displacement", repr(displacement), "--collect-ramp", repr(ramp),
     )
-    report, rc = launch(
-        RunOptions(scenario=sc, policy="vbl", clock=clock, duration_s=total, out_dir=out_dir,
-                   extra_controller_args=args, plots=plots),
-        echo=None if json_ else typer.echo,
-    )
+    with _RunProgress(not json_, f"collect {pair}") as prog:
+        report, rc = launch(
+            RunOptions(scenario=sc, policy="vbl", clock=clock, duration_s=total, out_dir=out_dir,
+                       extra_controller_args=args, plots=plots),
+            echo=None if json_ else typer.echo,
+            progress=prog.update if prog.enabled else None,
+        )
     summary_file = out_dir / "controller_summary.json"
     col: dict[str, Any] = {}
     if summary_file.is_file():
@@ -487,8 +720,8 @@ def collect(
             )
         typer.echo(
             f"collect: {result['samples']} of {cc.n_samples} samples in {result['segments']} segments; "
-            f"along the line {result['along_line_m']} m, height {result['dz_m']} m; fell: {fell}; "
-            f"wall {result['wall_s']} s"
+            f"along the line {_round(result['along_line_m'])} m, height {_round(result['dz_m'])} m; "
+            f"fell: {fell}; wall {_round(result['wall_s'], 1)} s"
         )
     if rc == 0 and (fell or not complete):
         if not json_:
@@ -513,12 +746,58 @@ def report(
         reps = [build_report(d) for d in dirs]
     except LogError as exc:
         _fail(str(exc))
+    for d, r in zip(dirs, reps, strict=True):
+        for name in r.get("logs_cut", []):
+            typer.echo(
+                f"report: {d / name} is cut (its writer was killed): the figures cover the part before the cut; "
+                f"`ultraslow log recover {d}` rewrites it so that any MCAP reader opens it",
+                err=True,
+            )
     if json_:
         typer.echo(json.dumps(reps[0] if len(reps) == 1 else reps, indent=2))
     elif len(reps) == 1:
         typer.echo(format_summary(reps[0]))
     else:
         typer.echo(format_side_by_side(reps[0], reps[1], [str(d) for d in dirs]))
+
+
+log_app = typer.Typer(no_args_is_help=True, help="Log files (MCAP): recover a log cut by a killed process.")
+app.add_typer(log_app, name="log")
+
+
+@log_app.command("recover")
+def log_recover(
+    paths: Annotated[list[Path], typer.Argument(help="MCAP files, or run folders (their truth.mcap and run.mcap).")],
+    json_: JsonOpt = False,
+) -> None:
+    """Rewrite each cut log (no closing magic: its writer was killed) as a closed MCAP file with its summary and
+    indexes, so that mcap.reader.make_reader(f).iter_messages() opens it; logs that are whole are left alone.
+
+    Exit codes: 0 every log is whole now, 2 a file is missing, foreign or damaged in the middle (left as it was).
+    """
+    from go2.mcaplog import LogError, is_cut, recover
+
+    files: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = [p / n for n in ("truth.mcap", "run.mcap") if (p / n).is_file()]
+            if not found:
+                _fail(f"PATHS: {str(p)!r} holds neither truth.mcap nor run.mcap")
+            files += found
+        else:
+            files.append(p)
+    results = []
+    for f in files:
+        try:
+            cut = is_cut(f)
+            n = recover(f)
+        except LogError as exc:
+            _fail(str(exc))
+        results.append({"log": str(f), "was_cut": cut, "messages": n})
+        if not json_:
+            typer.echo(f"{f}: {'recovered' if cut else 'whole, left alone'}, {n} messages")
+    if json_:
+        typer.echo(json.dumps(results, indent=2))
 
 
 @app.command()
@@ -542,7 +821,7 @@ def bench(
     ] = None,
     json_: JsonOpt = False,
 ) -> None:
-    """Performance figures and ratios, measured side by side in one run (see README, Performance)."""
+    """Performance figures and ratios, measured side by side in one run (docs/performance.md)."""
     from tools.bench import BenchConfig, run_bench, to_markdown
 
     res = run_bench(BenchConfig(quick=quick), echo=None if json_ else lambda m: typer.echo(m, err=True))
@@ -563,7 +842,7 @@ def bench(
 
 @app.command()
 def replay(
-    log: Annotated[Path, typer.Argument(help="A controller log (run.mcap) written by `ultraslow run`.")],
+    log: Annotated[Path, typer.Argument(help="A run folder of `ultraslow run`, or its controller log (run.mcap).")],
     policy: Annotated[
         str | None,
         typer.Option("--policy", help="Replay through another policy (stand, vbl, nn); default: the logged one."),
@@ -577,6 +856,7 @@ def replay(
 
     if policy is not None:
         _check_choice("--policy", policy, POLICIES)
+    log = _log_file(log, "LOG")
     try:
         res = do_replay(log, policy)
     except LogError as exc:
@@ -601,7 +881,10 @@ def replay(
 
 @app.command()
 def train(
-    logs: Annotated[list[Path], typer.Argument(help="Collect logs (run.mcap from `ultraslow collect`), any number.")],
+    logs: Annotated[
+        list[Path],
+        typer.Argument(help="Folders of `ultraslow collect` (or their run.mcap files), any number."),
+    ],
     pair: Annotated[str, typer.Option("--pair", help="Support diagonal: lfrh (FL+RR) or rflh (FR+RL).")],
     out: Annotated[Path, typer.Option("--out", help="Folder for <pair>.npz, <pair>_train_log.json, the plot.")] = Path(
         "models"
@@ -618,6 +901,7 @@ def train(
     from go2.constants import PAIRS
 
     _check_choice("--pair", pair, tuple(PAIRS))
+    logs = [_log_file(p, "LOGS") for p in logs]
     import yaml
 
     from trainer.config import TrainConfig
@@ -813,6 +1097,7 @@ def sweep_push(
             "--out", help="Sweep folder (each trial's run folder and sweep.json); default runs/sweep-push-<time>."
         ),
     ] = None,
+    doc: DocOpt = None,
     json_: JsonOpt = False,
 ) -> None:
     """Largest push [N] the policy survives on two legs, per direction, by bisection over lockstep balance runs."""
@@ -862,6 +1147,10 @@ def sweep_push(
             typer.echo(f"sweep-push: interrupted; trials so far in {out_dir / 'sweep.json'}", err=True)
             raise typer.Exit(130) from None
         prog.update(task, completed=per_dir * len(dirs), description="sweep-push done")
+    if doc is not None:
+        from tools.docs import write_doc
+
+        write_doc(doc, f"Push sweep: policy {policy}, pair {pair}", sys.argv[1:], format_push_result(res))
     if json_:
         typer.echo(json.dumps(res, indent=2))
     else:
@@ -892,9 +1181,14 @@ def sweep_gait(
         Path | None,
         typer.Option("--out", help="Sweep folder (run folders, sweep.json, table.md); default runs/sweep-gait-<time>."),
     ] = None,
+    doc: DocOpt = None,
     json_: JsonOpt = False,
 ) -> None:
-    """Matrix of course runs (variants x policies): a markdown table of the metrics against the targets."""
+    """Matrix of course runs (variants x policies): a markdown table of the metrics against the targets.
+
+    Exit codes: 0 every run ran and met every target, 1 a run failed or missed a target, 2 bad arguments,
+    130 interrupted.
+    """
     import time as _time
 
     from tools.sweep import GaitSweepConfig, SweepError, gait_scenarios, parse_policies, parse_variants
@@ -929,14 +1223,24 @@ def sweep_gait(
             typer.echo(f"sweep-gait: interrupted; runs so far in {out_dir / 'sweep.json'}", err=True)
             raise typer.Exit(130) from None
         prog.update(task, description="sweep-gait done")
+    if doc is not None:
+        from tools.docs import write_doc
+
+        n_pass = sum(1 for r in res["rows"] if r.get("pass"))
+        write_doc(doc, f"Gait sweep: the {scenario} course", sys.argv[1:],
+                  res["table_md"] + f"\n\n{n_pass} of {len(res['rows'])} runs pass.")
     if json_:
         typer.echo(json.dumps(res, indent=2))
     else:
         typer.echo(res["table_md"])
         n_pass = sum(1 for r in res["rows"] if r["pass"])
         typer.echo(f"\n{n_pass} of {len(res['rows'])} runs pass; sweep.json, table.md: {out_dir}")
-    if any(r["rc"] != 0 for r in res["rows"]):
-        raise typer.Exit(1)
+    raise typer.Exit(_sweep_exit_code(res["rows"]))
+
+
+def _sweep_exit_code(rows: list[dict[str, Any]]) -> int:
+    """0 only when every run of the sweep ran (exit 0) and met every target; else 1."""
+    return 0 if rows and all(r.get("rc") == 0 and r.get("pass") for r in rows) else 1
 
 
 def main() -> None:  # pragma: no cover
