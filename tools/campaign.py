@@ -211,6 +211,10 @@ def _exec_main(spec_file: str, run_dir: str, record_file: str) -> int:
     """``python -m tools.campaign SPEC RUN_DIR RECORD``: one run, its record as JSON (a Ray task's child)."""
     spec = RunSpec.from_json(json.loads(Path(spec_file).read_text()))
     rec = execute(spec, Path(run_dir))
+    parent = os.environ.get("ULTRASLOW_WORKER_PID")
+    if parent and str(os.getppid()) != parent:  # the Ray worker died: nobody will read or clean up
+        shutil.rmtree(Path(spec_file).parent, ignore_errors=True)
+        return 130
     tmp = Path(record_file + ".tmp")
     tmp.write_text(json.dumps(rec))
     tmp.replace(record_file)
@@ -272,9 +276,11 @@ def _pack(run_dir: Path) -> bytes:
 
 
 def _unpack(blob: bytes, run_dir: Path) -> None:
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True)
+    """The gathered run folder replaces what is in ``run_dir`` (``spec.json`` stays)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for p in run_dir.iterdir():
+        if p.name != "spec.json":
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
     with tarfile.open(fileobj=io.BytesIO(blob), mode="r:gz") as tar:
         tar.extractall(run_dir, filter="data")
 
@@ -440,7 +446,7 @@ class Campaign:
         self.engine, self.verdict, self.on_done, self.name = engine, verdict, on_done, name
         self.records: dict[str, dict[str, Any]] = {}
         self.order: list[str] = []
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()
         self.t0 = time.monotonic()
 
     def run_dir(self, spec: RunSpec) -> Path:
@@ -512,7 +518,8 @@ class Campaign:
         return [f.result() for f in futs]
 
     def summary(self) -> dict[str, Any]:
-        recs = [self.records[h] for h in self.order]
+        with self.lock:
+            recs = [self.records[h] for h in self.order]
         done = [r for r in recs if r.get("status") != "interrupted"]
         ran = [r for r in done if not r.get("reused")]
         overhead = [r["engine_s"] - r["run_s"] for r in ran
@@ -536,11 +543,12 @@ class Campaign:
         }
 
     def save(self) -> None:
-        recs = [{k: v for k, v in self.records[h].items() if k != "report"} for h in self.order]
-        body = {"name": self.name, "summary": self.summary(), "runs": recs}
-        tmp = self.out / "campaign.json.tmp"
-        tmp.write_text(json.dumps(body, indent=2, default=str))
-        tmp.replace(self.out / "campaign.json")
+        with self.lock:
+            recs = [{k: v for k, v in self.records[h].items() if k != "report"} for h in self.order]
+            body = {"name": self.name, "summary": self.summary(), "runs": recs}
+            tmp = self.out / "campaign.json.tmp"
+            tmp.write_text(json.dumps(body, indent=2, default=str))
+            tmp.replace(self.out / "campaign.json")
 
 
 def format_summary(s: Mapping[str, Any]) -> str:

@@ -685,6 +685,38 @@ def _sweep_progress(enabled: bool) -> Any:
     )
 
 
+EngineOpt = Annotated[
+    str,
+    typer.Option("--engine", help="Where runs execute: local (a pool of processes on this machine) or ray (a Ray "
+                 "cluster: --address, else a local one on 127.0.0.1; needs pip install '.[cluster]')."),
+]
+AddressOpt = Annotated[
+    str | None,
+    typer.Option("--address", help="Ray cluster to use with --engine ray (host:port of its head, or 'auto'); "
+                 "default: start a local cluster on 127.0.0.1 and stop it at the end."),
+]
+RetriesOpt = Annotated[
+    int, typer.Option("--retries", help="Times a run is started again when its worker is killed (SIGKILL, a lost "
+                      "Ray worker or node); a run that fails otherwise is recorded as failed, not retried.")
+]
+
+
+def _engine(engine: str, jobs: int, address: str | None, retries: int) -> Any:
+    from tools.campaign import CampaignError, make_engine
+
+    try:
+        return make_engine(engine, jobs=jobs, address=address, workers=jobs, retries=retries)
+    except CampaignError as exc:
+        _fail(str(exc))
+
+
+def _print_campaign(summary: dict[str, Any]) -> None:
+    from tools.campaign import format_summary
+
+    if summary:
+        typer.echo(format_summary(summary), err=True)
+
+
 @app.command("sweep-push")
 def sweep_push(
     policy: Annotated[
@@ -715,9 +747,17 @@ def sweep_push(
     out: Annotated[
         Path | None,
         typer.Option(
-            "--out", help="Sweep folder (each trial's run folder and sweep.json); default runs/sweep-push-<time>."
+            "--out", help="Sweep folder (runs/<trial>-<hash>/, sweep.json, campaign.json); a folder of an earlier "
+            "sweep is reused: finished trials are not run again. Default runs/sweep-push-<time>."
         ),
     ] = None,
+    engine: EngineOpt = "local",
+    address: AddressOpt = None,
+    jobs: Annotated[
+        int, typer.Option("--jobs", help="Runs at a time (local pool threads or local Ray workers); the two "
+                          "directions search side by side, each trial waits for the one before.")
+    ] = 1,
+    retries: RetriesOpt = 2,
     json_: JsonOpt = False,
 ) -> None:
     """Largest push [N] the policy survives on two legs, per direction, by bisection over lockstep balance runs."""
@@ -758,15 +798,20 @@ def sweep_push(
             if t["survived"] and t["force_n"] >= max_force:  # the search stops at once
                 prog.advance(task, per_dir - counts[t["direction"]])
 
+        eng = _engine(engine, jobs, address, retries)
         try:
-            res = do_sweep(cfg, on_start=start, on_done=done)
+            res = do_sweep(cfg, on_start=start, on_done=done, engine=eng)
         except SweepError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
-            typer.echo(f"sweep-push: interrupted; trials so far in {out_dir / 'sweep.json'}", err=True)
+            typer.echo(f"sweep-push: interrupted; trials so far in {out_dir / 'sweep.json'} (run it again with "
+                       "the same --out to go on)", err=True)
             raise typer.Exit(130) from None
+        finally:
+            eng.close()
         prog.update(task, completed=per_dir * len(dirs), description="sweep-push done")
+    _print_campaign(res.get("campaign") or {})
     if json_:
         typer.echo(json.dumps(res, indent=2))
     else:
@@ -791,12 +836,18 @@ def sweep_gait(
     clock: ClockOpt = "lockstep",
     duration: DurationOpt = None,
     jobs: Annotated[
-        int, typer.Option("--jobs", help="Runs at a time (each is two processes; keep 1 with --clock realtime).")
+        int, typer.Option("--jobs", help="Runs at a time: local pool threads, or the local Ray cluster's workers "
+                          "(each run is two processes; keep 1 with --clock realtime).")
     ] = 1,
     out: Annotated[
         Path | None,
-        typer.Option("--out", help="Sweep folder (run folders, sweep.json, table.md); default runs/sweep-gait-<time>."),
+        typer.Option("--out", help="Sweep folder (runs/<variant>-<policy>-<hash>/, sweep.json, table.md, "
+                     "campaign.json); a folder of an earlier sweep is reused: finished runs are not run again. "
+                     "Default runs/sweep-gait-<time>."),
     ] = None,
+    engine: EngineOpt = "local",
+    address: AddressOpt = None,
+    retries: RetriesOpt = 2,
     json_: JsonOpt = False,
 ) -> None:
     """Matrix of course runs (variants x policies): a markdown table of the metrics against the targets."""
@@ -828,12 +879,17 @@ def sweep_gait(
                 highlight=False,
             )
 
+        eng = _engine(engine, jobs, address, retries)
         try:
-            res = do_sweep(cfg, on_start=start, on_done=done)
+            res = do_sweep(cfg, on_start=start, on_done=done, engine=eng)
         except KeyboardInterrupt:
-            typer.echo(f"sweep-gait: interrupted; runs so far in {out_dir / 'sweep.json'}", err=True)
+            typer.echo(f"sweep-gait: interrupted; runs so far in {out_dir / 'sweep.json'} (run it again with "
+                       "the same --out to go on)", err=True)
             raise typer.Exit(130) from None
+        finally:
+            eng.close()
         prog.update(task, description="sweep-gait done")
+    _print_campaign(res.get("campaign") or {})
     if json_:
         typer.echo(json.dumps(res, indent=2))
     else:
@@ -841,6 +897,190 @@ def sweep_gait(
         n_pass = sum(1 for r in res["rows"] if r["pass"])
         typer.echo(f"\n{n_pass} of {len(res['rows'])} runs pass; sweep.json, table.md: {out_dir}")
     if any(r["rc"] != 0 for r in res["rows"]):
+        raise typer.Exit(1)
+
+
+@app.command("sweep-map")
+def sweep_map(
+    x: Annotated[
+        str, typer.Option("--x", help="First axis, key=v1,v2,...: push_n (push force [N]) or a scenario key "
+                          "(e.g. payload_kg [kg], terrain.friction).")
+    ],
+    y: Annotated[str, typer.Option("--y", help="Second axis, key=v1,v2,... (as --x, another key).")],
+    policy: Annotated[
+        str, typer.Option("--policy", help="Policy under test: vbl (VBL-QP teacher) or nn (certified networks).")
+    ] = "vbl",
+    metric: Annotated[
+        str, typer.Option("--metric", help="Number shown per cell: com_max_hold_m [m], support_slip_max_m [m], "
+                          "hold_s [s], com_rmse_m [m], fell_at_s [s], base_height_final_m [m].")
+    ] = "com_max_hold_m",
+    push: Annotated[
+        float, typer.Option("--push", help="Push force when neither axis is push_n [N] (0: no push).")
+    ] = 0.0,
+    direction: Annotated[
+        str, typer.Option("--direction", help="Push direction: lateral (world +y) or forward (world +x).")
+    ] = "lateral",
+    pair: Annotated[
+        str, typer.Option("--pair", help="Support diagonal held: rflh (FR+RL) or lfrh (FL+RR).")
+    ] = "rflh",
+    push_duration: Annotated[float, typer.Option("--push-duration", help="Push duration [s].")] = 0.1,
+    push_at: Annotated[float, typer.Option("--push-at", help="Push start after the two-leg hold starts [s].")] = 0.5,
+    settle: Annotated[float, typer.Option("--settle", help="Four-leg settle before the shift [s].")] = 1.0,
+    hold: Annotated[float, typer.Option("--hold", help="Two-leg hold [s] (a cell passes when 0.9 of it held).")] = 2.0,
+    set_: SetOpt = None,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Campaign folder (runs/, campaign.json, map.json, map.md, map.png); an earlier "
+                     "map's folder is reused: finished cells are not run again. Default runs/sweep-map-<time>."),
+    ] = None,
+    doc: Annotated[
+        Path | None,
+        typer.Option("--doc", help="Also write the map's markdown here (headed by this command, the commit and "
+                     "the date) and its PNG beside it (same name, .png).")
+    ] = None,
+    engine: EngineOpt = "local",
+    address: AddressOpt = None,
+    jobs: Annotated[int, typer.Option("--jobs", help="Runs at a time (local pool threads or local Ray workers).")] = 1,
+    retries: RetriesOpt = 2,
+    json_: JsonOpt = False,
+) -> None:
+    """Robustness map: a grid of lockstep two-leg balance trials over two parameters, pass/fail and a metric."""
+    import shutil
+    import subprocess as _sp
+    import time as _time
+
+    from tools.sweep import MapConfig, SweepError, format_map_doc, format_map_table, map_cells, map_spec, parse_axis
+    from tools.sweep import sweep_map as do_map
+
+    out_dir = out if out is not None else Path("runs") / f"sweep-map-{_time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        cfg = MapConfig(
+            x=parse_axis("--x", x), y=parse_axis("--y", y), policy=policy, pair=pair, direction=direction,
+            push_n=push, push_duration_s=push_duration, push_at_s=push_at, settle_s=settle, hold_s=hold,
+            metric=metric, sets=tuple(set_ or ()), out_dir=out_dir,
+        )
+        cells = map_cells(cfg)
+        for c in cells:
+            map_spec(cfg, *c)  # every cell is validated before any run
+    except SweepError as exc:
+        _fail(str(exc))
+    with _sweep_progress(not json_) as prog:
+        task = prog.add_task("sweep-map", total=len(cells))
+
+        def done(c: dict[str, Any]) -> None:
+            prog.advance(task)
+            verdict = "pass" if c["passed"] else "FAIL: " + ", ".join(c.get("why", []))
+            prog.console.print(f"{cfg.x.key}={c['x']:g} {cfg.y.key}={c['y']:g}: {verdict}  ({c['run_dir']})",
+                               soft_wrap=True, markup=False, highlight=False)
+
+        eng = _engine(engine, jobs, address, retries)
+        try:
+            res = do_map(cfg, engine=eng, on_done=done)
+        except KeyboardInterrupt:
+            typer.echo(f"sweep-map: interrupted; finished cells are kept in {out_dir / 'runs'} (run it again with "
+                       "the same --out to go on)", err=True)
+            raise typer.Exit(130) from None
+        finally:
+            eng.close()
+    command = "ultraslow " + " ".join(_shlex_quote(a) for a in sys.argv[1:])
+    try:
+        commit = _sp.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parent).stdout.strip()
+        dirty = _sp.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
+                        cwd=Path(__file__).resolve().parent).stdout.strip()
+        commit += " (with uncommitted changes)" if dirty else ""
+    except (OSError, _sp.CalledProcessError):
+        commit = "unknown (not a git checkout)"
+    date = _time.strftime("%Y-%m-%d %H:%M UTC", _time.gmtime())
+    (out_dir / "map.md").write_text(format_map_doc(res, command, commit, date, "map.png"))
+    if doc is not None:
+        doc.parent.mkdir(parents=True, exist_ok=True)
+        png = doc.with_suffix(".png")
+        shutil.copyfile(out_dir / "map.png", png)
+        doc.write_text(format_map_doc(res, command, commit, date, png.name))
+    _print_campaign(res["campaign"])
+    if json_:
+        typer.echo(json.dumps(res, indent=2))
+    else:
+        typer.echo(format_map_table(res))
+        typer.echo(f"\nmap.md, map.png, map.json: {out_dir}" + (f"; doc: {doc}" if doc else ""))
+    if res["campaign"]["failed"]:
+        raise typer.Exit(1)
+
+
+def _shlex_quote(a: str) -> str:
+    import shlex
+
+    return shlex.quote(a)
+
+
+@app.command("collect-many")
+def collect_many(
+    pair: Annotated[str, typer.Option("--pair", help="Support diagonal: lfrh (FL+RR) or rflh (FR+RL).")],
+    variant: Annotated[
+        list[str],
+        typer.Option("--variant", help="'name:key=value,key=value' (balance scenario --set overrides, e.g. "
+                     "payload_kg=1.0 or seed=3): one collect run per variant; repeatable."),
+    ],
+    duration: Annotated[
+        float, typer.Option("--duration", help="Seconds of two-leg samples per run [s] (500 per second).")
+    ] = 180.0,
+    displacement: Annotated[
+        float, typer.Option("--displacement", help="Largest CoM target offset [m] (along the support line, height).")
+    ] = 0.20,
+    segment: Annotated[float, typer.Option("--segment", help="Time each CoM target is held [s].")] = 3.0,
+    ramp: Annotated[float, typer.Option("--ramp", help="0: step to each new target; else its ramp time [s].")] = 0.0,
+    clock: ClockOpt = "lockstep",
+    plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Draw each run report's PNG plots.")] = False,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Campaign folder (runs/<variant>-<pair>-<hash>/run.mcap, collect.json, "
+                     "campaign.json); an earlier one is reused. Default runs/collect-many-<pair>-<time>."),
+    ] = None,
+    engine: EngineOpt = "local",
+    address: AddressOpt = None,
+    jobs: Annotated[int, typer.Option("--jobs", help="Runs at a time (local pool threads or local Ray workers).")] = 1,
+    retries: RetriesOpt = 2,
+    json_: JsonOpt = False,
+) -> None:
+    """Teacher (VBL-QP) data over a family of plants: one collect run per variant, as one campaign."""
+    import time as _time
+
+    from tools.sweep import SweepError, collect_spec, parse_variants
+    from tools.sweep import collect_many as do_collect
+
+    _check_choice("--clock", clock, ("lockstep", "realtime"))
+    out_dir = out if out is not None else Path("runs") / f"collect-many-{pair}-{_time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        specs = [collect_spec(v, pair, duration, segment, displacement, ramp, clock, plots)
+                 for v in parse_variants(variant)]
+    except SweepError as exc:
+        _fail(str(exc))
+    with _sweep_progress(not json_) as prog:
+        task = prog.add_task("collect-many", total=len(specs))
+
+        def done(r: dict[str, Any]) -> None:
+            prog.advance(task)
+            verdict = "complete" if r["pass"] else "FAIL: " + ", ".join(r["failed"])
+            prog.console.print(f"{r['variant']}: {r['samples']} of {r['samples_expected']} samples, {verdict}  "
+                               f"({r['log']})", soft_wrap=True, markup=False, highlight=False)
+
+        eng = _engine(engine, jobs, address, retries)
+        try:
+            res = do_collect(specs, out_dir, engine=eng, on_done=done)
+        except KeyboardInterrupt:
+            typer.echo(f"collect-many: interrupted; finished runs are kept in {out_dir / 'runs'}", err=True)
+            raise typer.Exit(130) from None
+        finally:
+            eng.close()
+    _print_campaign(res["campaign"])
+    if json_:
+        typer.echo(json.dumps(res, indent=2))
+    else:
+        for r in res["rows"]:
+            typer.echo(f"{r['variant']}: {r['log']}: {r['samples']} samples, complete {r['complete']}, "
+                       f"fell {r['fell']}")
+    if any(not r["pass"] for r in res["rows"]):
         raise typer.Exit(1)
 
 

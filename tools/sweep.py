@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -228,25 +229,47 @@ def hold_phase(run_dir: Path, pair: str) -> dict[str, Any]:
     }
 
 
-def run_push_trial(cfg: PushSweepConfig, direction: str, force_n: float) -> dict[str, Any]:
-    """One lockstep balance run with one push; the trial's verdict and facts."""
-    from tools.run import RunOptions, launch
+def push_spec(cfg: PushSweepConfig, direction: str, force_n: float) -> Any:
+    """The campaign run of one trial (a lockstep balance run with one push; its hold phase read back)."""
+    from go2.scenario import scenario_to_dict
+    from tools.campaign import RunSpec
 
-    timing = push_timing(cfg)
-    sc = push_scenario(cfg, direction, force_n)
-    run_dir = Path(cfg.out_dir) / f"{direction}-{force_n:07.3f}N"
-    report, rc = launch(
-        RunOptions(scenario=sc, policy=cfg.policy, clock="lockstep", duration_s=timing["duration_s"], out_dir=run_dir)
+    return RunSpec(
+        label=f"{direction}-{force_n:07.3f}N", scenario=scenario_to_dict(push_scenario(cfg, direction, force_n)),
+        policy=cfg.policy, clock="lockstep", duration_s=push_timing(cfg)["duration_s"],
+        facts=(f"hold_phase:{cfg.pair}",), params={"direction": direction, "force_n": float(force_n)},
     )
-    if rc == 130:
+
+
+def trial_from_record(cfg: PushSweepConfig, direction: str, force_n: float, rec: Mapping[str, Any]) -> dict[str, Any]:
+    """A trial's verdict from its campaign record; a run that did not finish raises (the search cannot go on)."""
+    if rec.get("status") == "interrupted":
         raise KeyboardInterrupt
-    if rc != 0:
-        procs = report.get("processes", {})
-        why = ", ".join(f"{k} {v.get('exit')}" for k, v in procs.items()) or f"exit code {rc}"
+    run_dir = Path(rec.get("run_dir", ""))
+    if rec.get("status") != "ok":
         raise SweepError(
-            f"trial {direction} {force_n:g} N: the run failed ({why}); see {run_dir}/sim.log, controller.log"
+            f"trial {direction} {force_n:g} N: the run failed ({rec.get('reason')}); see {run_dir}/sim.log, "
+            "controller.log"
         )
-    return push_verdict(cfg, direction, force_n, report, hold_phase(run_dir, cfg.pair), run_dir)
+    out = push_verdict(cfg, direction, force_n, rec["report"], rec["facts"]["hold_phase"], run_dir)
+    out["reused"] = bool(rec.get("reused"))
+    out["attempts"] = len(rec.get("attempts", [])) or 1
+    return out
+
+
+def run_push_trial(cfg: PushSweepConfig, direction: str, force_n: float, campaign: Any = None) -> dict[str, Any]:
+    """One trial through ``campaign`` (default: a one-run local campaign in ``cfg.out_dir``)."""
+    from tools.campaign import Campaign, LocalEngine
+
+    own = campaign is None
+    if own:
+        campaign = Campaign(Path(cfg.out_dir), LocalEngine(jobs=1), name="sweep-push")
+    try:
+        rec = campaign.submit(push_spec(cfg, direction, force_n)).result()
+    finally:
+        if own:
+            campaign.engine.close()
+    return trial_from_record(cfg, direction, force_n, rec)
 
 
 def push_verdict(
@@ -303,13 +326,28 @@ def push_verdict(
 
 def sweep_push(
     cfg: PushSweepConfig,
-    trial: Callable[[PushSweepConfig, str, float], dict[str, Any]] = run_push_trial,
+    trial: Callable[[PushSweepConfig, str, float], dict[str, Any]] | None = None,
     on_start: Callable[[str, float], None] | None = None,
     on_done: Callable[[dict[str, Any]], None] | None = None,
+    engine: Any = None,
 ) -> dict[str, Any]:
-    """The push sweep over ``cfg.directions``; writes ``cfg.out_dir/sweep.json`` after each trial."""
+    """The push sweep over ``cfg.directions`` (each direction's search in its own thread, trials
+    through one campaign on ``engine``, default a local pool of one); writes ``cfg.out_dir/sweep.json``
+    after each trial. ``trial`` replaces the campaign (tests)."""
+    from tools.campaign import Campaign, LocalEngine
+
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    campaign = None
+    own_engine = False
+    if trial is None:
+        own_engine = engine is None
+        engine = engine if engine is not None else LocalEngine(jobs=1)
+        campaign = Campaign(out, engine, name="sweep-push")
+
+        def trial(c: PushSweepConfig, d: str, f: float) -> dict[str, Any]:
+            return run_push_trial(c, d, f, campaign)
+
     result: dict[str, Any] = {
         "command": "sweep-push",
         "policy": cfg.policy,
@@ -326,16 +364,20 @@ def sweep_push(
         "timing": push_timing(cfg),
         "out_dir": str(out),
         "complete": False,
-        "directions": {},
+        "directions": {d: {"trials": []} for d in cfg.directions},
     }
+    lock = threading.Lock()
+
     def save() -> None:
-        (out / "sweep.json").write_text(json.dumps(result, indent=2))
+        with lock:
+            if campaign is not None:
+                result["campaign"] = campaign.summary()
+            (out / "sweep.json").write_text(json.dumps(result, indent=2))
 
-    for direction in cfg.directions:
-        done: list[dict[str, Any]] = []
-        result["directions"][direction] = {"trials": done}
+    def search(direction: str) -> None:
+        done: list[dict[str, Any]] = result["directions"][direction]["trials"]
 
-        def one(force: float, direction: str = direction, done: list[dict[str, Any]] = done) -> dict[str, Any]:
+        def one(force: float) -> dict[str, Any]:
             if on_start:
                 on_start(direction, force)
             rec = trial(cfg, direction, force)
@@ -349,6 +391,18 @@ def sweep_push(
         res["push_in_hold_all"] = all(t.get("push_in_hold", True) for t in res["trials"])
         result["directions"][direction] = res
         save()
+
+    try:
+        if len(cfg.directions) == 1 or campaign is None:
+            for d in cfg.directions:
+                search(d)
+        else:
+            with ThreadPoolExecutor(max_workers=len(cfg.directions)) as pool:
+                for fut in [pool.submit(search, d) for d in cfg.directions]:
+                    fut.result()
+    finally:
+        if own_engine and engine is not None:
+            engine.close()
     result["complete"] = True
     save()
     return result
@@ -603,18 +657,47 @@ def gait_row(variant: Variant, policy: str, report: Mapping[str, Any], rc: int, 
     return row
 
 
+def gait_specs(cfg: GaitSweepConfig) -> list[Any]:
+    """The campaign's runs (variant x policy), validated before any run starts."""
+    from go2.scenario import scenario_to_dict
+    from tools.campaign import RunSpec
+
+    return [
+        RunSpec(label=f"{v.name}-{p}", scenario=scenario_to_dict(sc), policy=p, clock=cfg.clock,
+                duration_s=cfg.duration_s, params={"variant": v.name, "policy": p, "sets": list(v.sets)})
+        for v, p, sc in gait_scenarios(cfg)
+    ]
+
+
+def gait_row_from_record(cfg: GaitSweepConfig, rec: Mapping[str, Any]) -> dict[str, Any]:
+    prm = rec.get("params", {})
+    v = Variant(str(prm.get("variant")), tuple(prm.get("sets", ())))
+    rc = rec.get("rc")
+    rc = 0 if rec.get("status") == "ok" else (rc if isinstance(rc, int) and rc != 0 else 1)
+    row = gait_row(v, str(prm.get("policy")), rec.get("report") or {}, rc, rec.get("run_dir", ""), cfg.clock)
+    row["reused"] = bool(rec.get("reused"))
+    row["attempts"] = len(rec.get("attempts", [])) or 1
+    if rec.get("status") != "ok":
+        row["reason"] = rec.get("reason")
+    return row
+
+
 def sweep_gait(
     cfg: GaitSweepConfig,
     on_start: Callable[[str, str], None] | None = None,
     on_done: Callable[[dict[str, Any]], None] | None = None,
+    engine: Any = None,
 ) -> dict[str, Any]:
-    """Run the matrix (``cfg.jobs`` at a time); writes sweep.json and table.md under ``cfg.out_dir``."""
-    from tools.run import RunOptions, launch
+    """Run the matrix as one campaign on ``engine`` (default: a local pool of ``cfg.jobs``); finished
+    runs of an earlier sweep in ``cfg.out_dir`` are reused. Writes sweep.json and table.md there."""
+    from tools.campaign import Campaign, LocalEngine
 
-    runs = gait_scenarios(cfg)
+    specs = gait_specs(cfg)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows: list[dict[str, Any] | None] = [None] * len(runs)
+    index = {s.digest(): i for i, s in enumerate(specs)}
+    rows: list[dict[str, Any] | None] = [None] * len(specs)
+    lock = threading.Lock()
     result: dict[str, Any] = {
         "command": "sweep-gait",
         "scenario": cfg.scenario,
@@ -631,37 +714,39 @@ def sweep_gait(
     }
 
     def save() -> None:
-        done = [r for r in rows if r is not None]
-        result["rows"] = done
-        (out / "sweep.json").write_text(json.dumps(result, indent=2))
-        (out / "table.md").write_text(format_gait_table(done) + "\n")
+        with lock:
+            done = [r for r in rows if r is not None]
+            result["rows"] = done
+            result["campaign"] = campaign.summary()
+            (out / "sweep.json").write_text(json.dumps(result, indent=2))
+            (out / "table.md").write_text(format_gait_table(done) + "\n")
 
-    def one(i: int) -> dict[str, Any]:
-        v, p, sc = runs[i]
-        if on_start:
-            on_start(v.name, p)
-        run_dir = out / f"{slug(v.name)}-{p}"
-        report, rc = launch(
-            RunOptions(scenario=sc, policy=p, clock=cfg.clock, duration_s=cfg.duration_s, out_dir=run_dir)
-        )
-        if rc == 130:
-            raise KeyboardInterrupt
-        return gait_row(v, p, report, rc, run_dir, cfg.clock)
+    def verdict(spec: Any, rec: Mapping[str, Any]) -> tuple[bool, list[str]]:
+        row = gait_row_from_record(cfg, rec)
+        return row["pass"], row["failed"]
 
-    def finish(i: int, row: dict[str, Any]) -> None:
-        rows[i] = row
+    def finished(spec: Any, rec: dict[str, Any]) -> None:
+        row = gait_row_from_record(cfg, rec)
+        rows[index[rec["hash"]]] = row
         save()
         if on_done:
             on_done(row)
 
-    if cfg.jobs == 1:
-        for i in range(len(runs)):
-            finish(i, one(i))
-    else:
-        with ThreadPoolExecutor(max_workers=cfg.jobs) as pool:
-            futures = {pool.submit(one, i): i for i in range(len(runs))}
-            for fut, i in futures.items():
-                finish(i, fut.result())
+    own = engine is None
+    engine = engine if engine is not None else LocalEngine(jobs=cfg.jobs)
+    campaign = Campaign(out, engine, verdict=verdict, on_done=finished, name="sweep-gait")
+    try:
+        futs = []
+        for spec in specs:
+            if on_start:
+                on_start(spec.params["variant"], spec.policy)
+            futs.append(campaign.submit(spec))
+        recs = [f.result() for f in futs]
+        if any(r.get("status") == "interrupted" for r in recs):
+            raise KeyboardInterrupt
+    finally:
+        if own:
+            engine.close()
     result["complete"] = True
     save()
     result["table_md"] = format_gait_table([r for r in rows if r is not None])
@@ -706,3 +791,359 @@ def format_gait_table(rows: Sequence[Mapping[str, Any]]) -> str:
         cells.append(verdict)
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# sweep-map: a two-parameter campaign of balance push trials, read as a robustness map
+
+#: axis key that sets the push force [N] (in the map's push direction); any other key is a scenario
+#: override (``dotted.key``), e.g. ``payload_kg`` or ``terrain.friction``.
+PUSH_AXIS = "push_n"
+
+
+@dataclass(frozen=True)
+class Axis:
+    key: str
+    values: tuple[float, ...]
+
+
+def parse_axis(option: str, text: str) -> Axis:
+    """``key=v1,v2,...`` (numbers, at least two, distinct)."""
+    key, eq, body = text.partition("=")
+    key = key.strip()
+    if not eq or not key:
+        raise SweepError(f"{option}: {text!r} is not key=v1,v2,...; allowed: e.g. payload_kg=0,0.5,1,1.5")
+    vals: list[float] = []
+    for item in body.split(","):
+        try:
+            v = float(item)
+        except ValueError:
+            raise SweepError(
+                f"{option}: {item.strip()!r} in {text!r} is not a number; allowed: key=v1,v2,..."
+            ) from None
+        if not math.isfinite(v):
+            raise SweepError(f"{option}: {item.strip()!r} in {text!r} is not finite; allowed: finite numbers")
+        vals.append(v)
+    if len(vals) < 2 or len(set(vals)) != len(vals):
+        raise SweepError(f"{option}: {text!r} is not allowed; allowed: at least two distinct values")
+    if key == PUSH_AXIS and min(vals) < 0:
+        raise SweepError(f"{option}: {text!r} is not allowed; allowed: push forces >= 0 N")
+    return Axis(key, tuple(vals))
+
+
+#: metrics a map may show: the trial record's and the report's numbers
+MAP_METRICS = ("com_max_hold_m", "support_slip_max_m", "hold_s", "com_rmse_m", "fell_at_s", "base_height_final_m")
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """A grid of lockstep balance trials: x values x y values, a push per trial, one metric shown."""
+
+    x: Axis
+    y: Axis
+    policy: str = "vbl"
+    pair: str = "rflh"
+    direction: str = "lateral"
+    push_n: float = 0.0  #: push force when neither axis is push_n [N] (0: no push)
+    push_duration_s: float = 0.1
+    push_at_s: float = 0.5
+    settle_s: float = 1.0
+    hold_s: float = 2.0
+    metric: str = "com_max_hold_m"
+    sets: tuple[str, ...] = ()
+    out_dir: Path = field(default_factory=lambda: Path("runs") / f"sweep-map-{time.strftime('%Y%m%d-%H%M%S')}")
+
+    def __post_init__(self) -> None:
+        if self.x.key == self.y.key:
+            raise SweepError(f"--y: {self.y.key!r} is the --x key too; allowed: two different keys")
+        if self.direction not in DIRECTIONS:
+            raise SweepError(f"--direction: {self.direction!r} is not allowed; allowed: {', '.join(DIRECTIONS)}")
+        if self.metric not in MAP_METRICS:
+            raise SweepError(f"--metric: {self.metric!r} is not allowed; allowed: {', '.join(MAP_METRICS)}")
+        if not (math.isfinite(self.push_n) and self.push_n >= 0):
+            raise SweepError(f"--push: {self.push_n!r} is not allowed; allowed: a number >= 0 N")
+        self.push_config()  # policy, pair, timing
+
+    def push_config(self, extra: Sequence[str] = ()) -> PushSweepConfig:
+        return PushSweepConfig(
+            policy=self.policy, directions=(self.direction,), pair=self.pair, push_duration_s=self.push_duration_s,
+            push_at_s=self.push_at_s, settle_s=self.settle_s, hold_s=self.hold_s, sets=(*self.sets, *extra),
+            out_dir=self.out_dir,
+        )
+
+
+def _axis_set(axis: Axis, v: float) -> list[str]:
+    return [] if axis.key == PUSH_AXIS else [f"{axis.key}={v!r}"]
+
+
+def map_cells(cfg: MapConfig) -> list[tuple[float, float, PushSweepConfig, float]]:
+    """(x, y, trial config, push force) of each cell, rows of y then x."""
+    out = []
+    for yv in cfg.y.values:
+        for xv in cfg.x.values:
+            force = xv if cfg.x.key == PUSH_AXIS else yv if cfg.y.key == PUSH_AXIS else cfg.push_n
+            out.append((xv, yv, cfg.push_config([*_axis_set(cfg.x, xv), *_axis_set(cfg.y, yv)]), force))
+    return out
+
+
+def map_spec(cfg: MapConfig, xv: float, yv: float, pcfg: PushSweepConfig, force: float) -> Any:
+    from go2.scenario import ScenarioError, load_scenario, scenario_to_dict
+    from tools.campaign import RunSpec
+
+    sets = push_overrides(pcfg, cfg.direction, force)
+    if force <= 0:
+        sets = [s for s in sets if not s.startswith("pushes=")]
+    try:
+        sc = load_scenario("balance", sets)
+    except ScenarioError as exc:
+        raise SweepError(f"cell {cfg.x.key}={xv:g}, {cfg.y.key}={yv:g}: {exc}") from None
+    return RunSpec(
+        label=f"{slug(cfg.x.key)}={xv:g}_{slug(cfg.y.key)}={yv:g}", scenario=scenario_to_dict(sc), policy=cfg.policy,
+        clock="lockstep", duration_s=push_timing(pcfg)["duration_s"], facts=(f"hold_phase:{cfg.pair}",),
+        params={"x": xv, "y": yv, "force_n": force}, plots=False,
+    )
+
+
+def map_cell(cfg: MapConfig, pcfg: PushSweepConfig, rec: Mapping[str, Any]) -> dict[str, Any]:
+    """A cell from its record: pass = the trial survived (sweep-push's rule); the metric's value."""
+    prm = rec.get("params", {})
+    cell: dict[str, Any] = {"x": prm.get("x"), "y": prm.get("y"), "force_n": prm.get("force_n"),
+                            "run_dir": rec.get("run_dir"), "status": rec.get("status")}
+    if rec.get("status") != "ok":
+        cell.update(passed=False, reason=rec.get("reason"), value=None, why=["run_failed"])
+        return cell
+    t = push_verdict(pcfg, cfg.direction, float(prm.get("force_n", 0.0)), rec["report"], rec["facts"]["hold_phase"],
+                     rec.get("run_dir", ""))
+    v = t.get(cfg.metric, rec["report"].get(cfg.metric))
+    why = (["fell"] if t["fell"] else []) + ([] if t["hold_completed"] else ["hold_not_completed"])
+    cell.update(passed=bool(t["survived"]), value=v if isinstance(v, int | float) else None, why=why,
+                fell=t["fell"], hold_s=t["hold_s"])
+    return cell
+
+
+def sweep_map(cfg: MapConfig, engine: Any = None, on_done: Callable[[dict[str, Any]], None] | None = None
+              ) -> dict[str, Any]:
+    """The grid as one campaign; writes map.json, map.md (table) and map.png under ``cfg.out_dir``."""
+    from tools.campaign import Campaign, LocalEngine
+
+    cells = map_cells(cfg)
+    specs = [map_spec(cfg, *c) for c in cells]  # every cell validated before any run
+    pcfgs = {s.digest(): c[2] for s, c in zip(specs, cells, strict=True)}
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def verdict(spec: Any, rec: Mapping[str, Any]) -> tuple[bool, list[str]]:
+        c = map_cell(cfg, pcfgs[spec.digest()], rec)
+        return c["passed"], c["why"]
+
+    def finished(spec: Any, rec: dict[str, Any]) -> None:
+        if on_done:
+            on_done(map_cell(cfg, pcfgs[spec.digest()], rec))
+
+    own = engine is None
+    engine = engine if engine is not None else LocalEngine(jobs=1)
+    campaign = Campaign(out, engine, verdict=verdict, on_done=finished, name="sweep-map")
+    try:
+        recs = campaign.run_all(specs)
+        if any(r.get("status") == "interrupted" for r in recs):
+            raise KeyboardInterrupt
+    finally:
+        if own:
+            engine.close()
+    res = {
+        "command": "sweep-map",
+        "x": {"key": cfg.x.key, "values": list(cfg.x.values)},
+        "y": {"key": cfg.y.key, "values": list(cfg.y.values)},
+        "policy": cfg.policy, "pair": cfg.pair, "direction": cfg.direction, "push_n": cfg.push_n,
+        "push_duration_s": cfg.push_duration_s, "push_at_s": cfg.push_at_s, "settle_s": cfg.settle_s,
+        "hold_s": cfg.hold_s, "metric": cfg.metric, "sets": list(cfg.sets),
+        "pass_rule": f"not fell and two-leg hold of {cfg.pair} >= {HOLD_FRACTION:g} * hold_s, ending in the planned "
+        "lowering",
+        "cells": [map_cell(cfg, pcfgs[s.digest()], r) for s, r in zip(specs, recs, strict=True)],
+        "campaign": campaign.summary(),
+        "out_dir": str(out),
+    }
+    (out / "map.json").write_text(json.dumps(res, indent=2))
+    plot_map(res, out / "map.png")
+    return res
+
+
+def _axis_label(key: str) -> str:
+    return "push force [N]" if key == PUSH_AXIS else key
+
+
+def plot_map(res: Mapping[str, Any], path: Path) -> None:
+    """Two heat maps side by side: pass/fail, and the metric (failed cells hatched)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.colors import ListedColormap
+
+    xs, ys = res["x"]["values"], res["y"]["values"]
+    ok = np.full((len(ys), len(xs)), np.nan)
+    val = np.full((len(ys), len(xs)), np.nan)
+    for c in res["cells"]:
+        i, j = ys.index(c["y"]), xs.index(c["x"])
+        ok[i, j] = 1.0 if c["passed"] else 0.0
+        if c.get("value") is not None:
+            val[i, j] = c["value"]
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.8), dpi=80)
+    axes[0].imshow(ok, origin="lower", cmap=ListedColormap(["#d62728", "#2ca02c"]), vmin=0, vmax=1, aspect="auto")
+    axes[0].set_title(f"pass (green) / fail (red), {res['policy']}, pair {res['pair']}", fontsize=9)
+    im = axes[1].imshow(val, origin="lower", cmap="viridis", aspect="auto")
+    axes[1].set_title(res["metric"], fontsize=9)
+    fig.colorbar(im, ax=axes[1], shrink=0.85)
+    for ax in axes:
+        ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs])
+        ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys])
+        ax.set_xlabel(_axis_label(res["x"]["key"]))
+        ax.set_ylabel(_axis_label(res["y"]["key"]))
+    for i in range(len(ys)):
+        for j in range(len(xs)):
+            if ok[i, j] == 0.0:
+                axes[1].text(j, i, "x", ha="center", va="center", color="white", fontsize=11)
+            if np.isfinite(val[i, j]):
+                axes[0].text(j, i, f"{val[i, j]:.3g}", ha="center", va="center", color="white", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def format_map_table(res: Mapping[str, Any]) -> str:
+    """Markdown: rows y, columns x; a cell is ``pass``/``FAIL (why)`` and the metric's value."""
+    xs, ys = res["x"]["values"], res["y"]["values"]
+    by = {(c["x"], c["y"]): c for c in res["cells"]}
+    head = f"{_axis_label(res['y']['key'])} \\ {_axis_label(res['x']['key'])}"
+    lines = ["| " + " | ".join([head, *[f"{v:g}" for v in xs]]) + " |", "|" + "---|" * (len(xs) + 1)]
+    for yv in reversed(ys):
+        cells = [f"{yv:g}"]
+        for xv in xs:
+            c = by.get((xv, yv))
+            if c is None:
+                cells.append("-")
+                continue
+            v = "-" if c.get("value") is None else f"{c['value']:.4g}"
+            cells.append(f"pass {v}" if c["passed"] else f"FAIL ({', '.join(c.get('why', []))}) {v}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def format_map_doc(res: Mapping[str, Any], command: str, commit: str, date: str, png: str) -> str:
+    """The map's markdown: headed by the command that made it, the commit and the date."""
+    s = res["campaign"]
+    return "\n".join([
+        f"# Robustness map: {_axis_label(res['x']['key'])} x {_axis_label(res['y']['key'])}",
+        "",
+        "Written by:",
+        "",
+        "```",
+        command,
+        "```",
+        "",
+        f"commit {commit}, {date}. Policy {res['policy']}, pair {res['pair']} held {res['hold_s']:g} s after a "
+        f"{res['settle_s']:g} s settle; push {res['direction']} {res['push_duration_s']:g} s long, "
+        f"{res['push_at_s']:g} s into the hold. Lockstep runs.",
+        "",
+        f"A cell passes when {res['pass_rule']}. Each cell also shows `{res['metric']}`.",
+        "",
+        f"![robustness map]({png})",
+        "",
+        format_map_table(res),
+        "",
+        f"Campaign: {s['runs']} runs (ran {s['ran']}, reused {s['reused']}, retried {s['retried']}, "
+        f"failed {s['failed']}), engine {s['engine']}.",
+        "",
+    ])
+
+
+# ---------------------------------------------------------------------------------------------
+# collect-many: teacher data over a family of plants
+
+
+def collect_spec(variant: Variant, pair: str, duration: float, segment: float, displacement: float, ramp: float,
+                 clock: str, plots: bool) -> Any:
+    """One ``ultraslow collect`` run (balance scenario, one pair, the collect controller arguments) as a spec."""
+    import dataclasses
+
+    from controller.collect import CollectConfig, CollectError
+    from controller.schedule import ScheduleConfig
+    from go2.constants import PAIRS
+    from go2.scenario import ScenarioError, load_scenario, scenario_to_dict
+    from tools.campaign import RunSpec
+
+    if pair not in PAIRS:
+        raise SweepError(f"--pair: {pair!r} is not allowed; allowed: {', '.join(PAIRS)}")
+    try:
+        sc = load_scenario("balance", list(variant.sets))
+        cc = CollectConfig(pair=pair, duration_s=duration, segment_s=segment, displacement_m=displacement,
+                           ramp_s=ramp, seed=sc.seed)
+        if sc.terrain.kind != "flat":
+            raise SweepError(f"--variant {variant.name!r}: terrain.kind {sc.terrain.kind!r} is not allowed for "
+                             "collect; allowed: flat")
+        total = cc.run_duration_s(ScheduleConfig.from_gait(sc.gait))
+        sc = dataclasses.replace(
+            sc, name=f"collect-{pair}",
+            description=f"Teacher data collection on {pair}: {cc.n_samples} two-leg samples in {cc.n_segments} "
+            f"segments of {segment:g} s, CoM targets within {displacement:g} m",
+            duration_s=total, gait=dataclasses.replace(sc.gait, pairs=(pair,)),
+        )
+    except (ScenarioError, CollectError) as exc:
+        raise SweepError(f"--variant {variant.name!r}: {exc}") from None
+    args = ("--collect", pair, "--collect-duration", repr(duration), "--collect-segment", repr(segment),
+            "--collect-displacement", repr(displacement), "--collect-ramp", repr(ramp))
+    return RunSpec(label=f"{variant.name}-{pair}", scenario=scenario_to_dict(sc), policy="vbl", clock=clock,
+                   duration_s=total, controller_args=args, plots=plots,
+                   params={"variant": variant.name, "sets": list(variant.sets), "pair": pair,
+                           "samples_expected": cc.n_samples})
+
+
+def collect_row(rec: Mapping[str, Any]) -> dict[str, Any]:
+    """A collect run's row: its dataset log, samples, whether it is complete (read from the run folder)."""
+    prm = rec.get("params", {})
+    run_dir = Path(rec.get("run_dir", ""))
+    col: dict[str, Any] = {}
+    try:
+        col = json.loads((run_dir / "controller_summary.json").read_text()).get("collect") or {}
+    except (OSError, ValueError):
+        col = {}
+    rep = rec.get("report") or {}
+    fell = bool(rep.get("fell", True))
+    complete = bool(col.get("complete"))
+    ok = rec.get("status") == "ok" and complete and not fell
+    why = [] if ok else (["run_failed"] if rec.get("status") != "ok" else []) + (["fell"] if fell else []) + (
+        [] if complete else ["incomplete"])
+    return {"variant": prm.get("variant"), "pair": prm.get("pair"), "log": str(run_dir / "run.mcap"),
+            "samples": col.get("samples", 0), "samples_expected": prm.get("samples_expected"),
+            "segments": col.get("segments", 0), "fell": fell, "complete": complete, "pass": ok, "failed": why,
+            "reason": rec.get("reason"), "reused": bool(rec.get("reused")), "wall_s": rep.get("wall_s")}
+
+
+def collect_many(specs: Sequence[Any], out_dir: Path, engine: Any = None,
+                 on_done: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """The collect runs as one campaign; writes collect.json under ``out_dir``."""
+    from tools.campaign import Campaign, LocalEngine
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def verdict(spec: Any, rec: Mapping[str, Any]) -> tuple[bool, list[str]]:
+        row = collect_row(rec)
+        return row["pass"], row["failed"]
+
+    own = engine is None
+    engine = engine if engine is not None else LocalEngine(jobs=1)
+    campaign = Campaign(out, engine, verdict=verdict, name="collect-many",
+                        on_done=(lambda s, r: on_done(collect_row(r))) if on_done else None)
+    try:
+        recs = campaign.run_all(specs)
+        if any(r.get("status") == "interrupted" for r in recs):
+            raise KeyboardInterrupt
+    finally:
+        if own:
+            engine.close()
+    res = {"command": "collect-many", "rows": [collect_row(r) for r in recs], "campaign": campaign.summary(),
+           "out_dir": str(out)}
+    (out / "collect.json").write_text(json.dumps(res, indent=2))
+    return res
