@@ -322,8 +322,14 @@ class RayEngine:
     name = "ray"
 
     def __init__(self, address: str | None = None, workers: int = 2, retries: int = 2) -> None:
+        if not address:
+            # Ray maps 127.0.0.1 to the host's routable address unless it runs as a one-host cluster
+            # (its Windows/macOS mode): then the GCS, raylet and workers all bind to loopback.
+            os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         try:
             import ray
+            from ray._private import ray_constants
         except ImportError:
             raise CampaignError(
                 "--engine: 'ray' needs Ray; allowed: install the cluster extra (pip install '.[cluster]') "
@@ -339,7 +345,7 @@ class RayEngine:
             self.ctx = ray.init(address=address, **common)
             self.local_cluster = False
         else:
-            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+            ray_constants.ENABLE_RAY_CLUSTER = False  # ray imported before the variable was set
             self.ctx = ray.init(num_cpus=workers, num_gpus=0, _node_ip_address="127.0.0.1",
                                 object_store_memory=100 * 1024 * 1024, **common)
             self.local_cluster = True

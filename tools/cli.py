@@ -964,6 +964,16 @@ def sweep_map(
             map_spec(cfg, *c)  # every cell is validated before any run
     except SweepError as exc:
         _fail(str(exc))
+    # the code that runs the cells: taken before the runs
+    command = "ultraslow " + " ".join(_shlex_quote(a) for a in sys.argv[1:])
+    try:
+        commit = _sp.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parent).stdout.strip()
+        dirty = _sp.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
+                        cwd=Path(__file__).resolve().parent).stdout.strip()
+        commit += " (with uncommitted changes)" if dirty else ""
+    except (OSError, _sp.CalledProcessError):
+        commit = "unknown (not a git checkout)"
     with _sweep_progress(not json_) as prog:
         task = prog.add_task("sweep-map", total=len(cells))
 
@@ -982,15 +992,6 @@ def sweep_map(
             raise typer.Exit(130) from None
         finally:
             eng.close()
-    command = "ultraslow " + " ".join(_shlex_quote(a) for a in sys.argv[1:])
-    try:
-        commit = _sp.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
-                         cwd=Path(__file__).resolve().parent).stdout.strip()
-        dirty = _sp.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
-                        cwd=Path(__file__).resolve().parent).stdout.strip()
-        commit += " (with uncommitted changes)" if dirty else ""
-    except (OSError, _sp.CalledProcessError):
-        commit = "unknown (not a git checkout)"
     date = _time.strftime("%Y-%m-%d %H:%M UTC", _time.gmtime())
     (out_dir / "map.md").write_text(format_map_doc(res, command, commit, date, "map.png"))
     if doc is not None:
