@@ -339,6 +339,7 @@ class RayEngine:
             raise CampaignError(f"--workers: {workers!r} is not allowed; allowed: an integer >= 1")
         self.ray, self.retries, self.workers = ray, retries, workers
         t0 = time.monotonic()
+        self.temp_dir: str | None = None
         common = {"include_dashboard": False, "configure_logging": False, "log_to_driver": False,
                   "ignore_reinit_error": False}
         if address:
@@ -346,7 +347,9 @@ class RayEngine:
             self.local_cluster = False
         else:
             ray_constants.ENABLE_RAY_CLUSTER = False  # ray imported before the variable was set
-            self.ctx = ray.init(num_cpus=workers, num_gpus=0, _node_ip_address="127.0.0.1",
+            # the cluster's logs and sockets live in a scratch folder removed at close()
+            self.temp_dir = tempfile.mkdtemp(prefix="ultraslow-ray-")
+            self.ctx = ray.init(num_cpus=workers, num_gpus=0, _node_ip_address="127.0.0.1", _temp_dir=self.temp_dir,
                                 object_store_memory=100 * 1024 * 1024, **common)
             self.local_cluster = True
         self.start_s = time.monotonic() - t0
@@ -411,6 +414,8 @@ class RayEngine:
         self.pool.shutdown(wait=True, cancel_futures=True)
         if self.ray.is_initialized():
             self.ray.shutdown()
+        if self.temp_dir:
+            shutil.rmtree(self.temp_dir, ignore_errors=True)
 
 
 def make_engine(engine: str, *, jobs: int = 1, address: str | None = None, workers: int = 2,
