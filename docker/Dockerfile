@@ -5,6 +5,7 @@
 #   runtime  simulator and controller: the project without the `train` extra, so no torch
 #            (the controller never imports it; DESIGN.md)
 #   trainer  runtime plus torch 2.13.0 (CPU wheel) and the `train` extra (cvxpy, Clarabel, SCS)
+#   cluster  runtime plus the `cluster` extra (Ray): campaign head, workers and driver
 #
 #   docker build -f docker/Dockerfile --target runtime -t ultraslow:runtime .
 #   docker build -f docker/Dockerfile --target trainer -t ultraslow:trainer .
@@ -75,3 +76,13 @@ RUN pip install -c constraints.txt --index-url "$TORCH_INDEX_URL" torch==2.13.0 
 USER go2
 WORKDIR /runs
 CMD ["ultraslow", "--help"]
+
+# ---- cluster: + Ray (the `cluster` extra), for campaigns across hosts -----------------------
+FROM runtime AS cluster
+USER root
+WORKDIR /opt/ultraslow
+RUN pip install -c constraints.txt ".[cluster]" \
+    && python -c "import ray; print('ray', ray.__version__)"
+USER go2
+WORKDIR /runs
+CMD ["ray", "--help"]

@@ -37,6 +37,20 @@ x-runtime: &runtime
   ulimits:
     rtprio: 99
 
+x-cluster: &cluster
+  image: ultraslow:cluster
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+    target: cluster
+  profiles: [cluster]
+  network_mode: host
+  environment:
+    <<: *env
+    RAY_AUTH_MODE: token
+    RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:-}
+  restart: unless-stopped
+
 services:
   zenoh-router:
     image: eclipse/zenoh:1.10.2        # same Zenoh release as eclipse-zenoh in constraints.txt
@@ -180,6 +194,52 @@ services:
       - /runs/compose-can
     volumes:
       - runs:/runs
+
+  # Campaigns across hosts (profile cluster): a Ray head on one host, a Ray worker on each host,
+  # the campaign (any sweep, --engine ray) started from the head's host. Ray uses many ports
+  # between hosts, so these share the host's network. The same RAY_AUTH_TOKEN on every host
+  # (e.g. `openssl rand -hex 32`); RAY_CPUS: runs at a time on that host (each run is two processes).
+  #   host A:  RAY_AUTH_TOKEN=... docker compose -f docker/compose.yaml --profile cluster up -d ray-head
+  #   host B:  RAY_AUTH_TOKEN=... RAY_HEAD=<A> docker compose -f docker/compose.yaml --profile cluster up -d ray-worker
+  #   host A:  RAY_AUTH_TOKEN=... docker compose -f docker/compose.yaml --profile cluster run --rm campaign
+  #            (the default sweep-gait; give another command line after `campaign` for another campaign)
+  # Each run's folder is packed on the worker and unpacked into the campaign's --out on host A.
+  ray-head:
+    <<: *cluster
+    command:
+      - ray
+      - start
+      - --head
+      - --block
+      - --port=6379
+      - --num-cpus=${RAY_CPUS:-2}
+      - --include-dashboard=false
+      - --disable-usage-stats
+
+  ray-worker:
+    <<: *cluster
+    command:
+      - ray
+      - start
+      - --block
+      - --address=${RAY_HEAD:-127.0.0.1}:6379
+      - --num-cpus=${RAY_CPUS:-2}
+      - --disable-usage-stats
+
+  campaign:
+    <<: *cluster
+    restart: "no"
+    volumes:
+      - runs:/runs
+    command:
+      - ultraslow
+      - sweep-gait
+      - --engine
+      - ray
+      - --address
+      - ${RAY_HEAD:-127.0.0.1}:6379
+      - --out
+      - /runs/sweep-gait
 
 volumes:
   runs:

@@ -356,3 +356,28 @@ def test_interrupting_a_sweep_and_starting_it_again_reruns_only_unfinished_runs(
     assert (s["runs"], s["reused"], s["ran"]) == (4, len(finished), 4 - len(finished))
     assert f"reused {len(finished)}" in res.stderr
     assert all((out / "runs" / n / "result.json").stat().st_mtime == m for n, m in mtimes.items())
+
+
+# ---- docker compose: the Ray services ------------------------------------------------------
+
+
+def test_compose_ray_services_use_real_ray_start_options() -> None:
+    import re
+
+    import yaml
+
+    pytest.importorskip("ray")
+    services = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())["services"]
+    for name in ("ray-head", "ray-worker", "campaign"):
+        svc = services[name]
+        assert svc["profiles"] == ["cluster"] and svc["build"]["target"] == "cluster", name
+        assert svc["environment"]["RAY_AUTH_MODE"] == "token", name
+    ray_cli = Path(sys.executable).with_name("ray")
+    help_text = subprocess.run([str(ray_cli), "start", "--help"], capture_output=True, text=True, timeout=120).stdout
+    for name in ("ray-head", "ray-worker"):
+        cmd = services[name]["command"]
+        assert cmd[:2] == ["ray", "start"] and "--block" in cmd, name
+        for flag in (a.split("=", 1)[0] for a in cmd[2:]):
+            assert re.search(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", help_text), f"{name}: {flag}"
+    assert services["ray-worker"]["command"][3].endswith(":6379")
+    assert services["campaign"]["command"][:4] == ["ultraslow", "sweep-gait", "--engine", "ray"]
