@@ -327,6 +327,15 @@ def test_slug() -> None:
         (["sweep-gait", "--clock", "slow"], "--clock"),
         (["sweep-gait", "--duration", "0"], "--duration"),
         (["sweep-gait", "--jobs", "0"], "--jobs"),
+        (["sweep-gait", "--policies", "stand", "--engine", "spark"], "--engine"),
+        (["sweep-gait", "--policies", "stand", "--address", "h:6379"], "--address"),
+        (["sweep-push", "--retries", "-1"], "--retries"),
+        (["sweep-map", "--x", "push_n=0,10", "--y", "payload_kg"], "--y"),
+        (["sweep-map", "--x", "push_n=0,10", "--y", "push_n=1,2"], "--y"),
+        (["sweep-map", "--x", "push_n=0,10", "--y", "payload_kg=0,1", "--metric", "speed"], "--metric"),
+        (["sweep-map", "--x", "push_n=0,10", "--y", "payload_kg=-1,1"], "payload_kg"),
+        (["collect-many", "--pair", "lfrh", "--variant", "a:foo.bar=1"], "--variant 'a'"),
+        (["collect-many", "--pair", "xx", "--variant", "a:seed=1"], "--pair"),
     ],
 )
 def test_cli_bad_input(tmp_path: Path, args: list[str], match: str) -> None:
@@ -371,7 +380,11 @@ def test_sweep_gait_one_real_short_run(tmp_path: Path) -> None:
     saved = json.loads((out / "sweep.json").read_text())
     assert saved["complete"] and len(saved["rows"]) == 1 and saved["rows"][0]["rc"] == 0
     assert (out / "table.md").read_text().startswith("| variant | policy |")
-    assert (out / "s1-vbl" / "report.json").is_file()
+    (run_dir,) = (out / "runs").glob("s1-vbl-*")
+    assert (run_dir / "report.json").is_file() and (run_dir / "result.json").is_file()
+    again = _cli("sweep-gait", "--policies", "vbl", "--variant", "s1:seed=1", "--duration", "6", "--out", str(out),
+                 timeout=120)
+    assert again.returncode == 0 and "ran 0," in again.stderr and "reused 1" in again.stderr, again.stderr
 
 
 def test_sweep_gait_runs_jobs_in_parallel_threads(tmp_path: Path) -> None:

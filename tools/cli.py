@@ -779,6 +779,7 @@ def sweep_push(
     except SweepError as exc:
         _fail(str(exc))
     per_dir = bisection_trials(max_force, tol)
+    eng = _engine(engine, jobs, address, retries)  # before any output: a bad engine option fails cleanly
     with _sweep_progress(not json_) as prog:
         task = prog.add_task("sweep-push", total=per_dir * len(dirs))
         counts: dict[str, int] = {}
@@ -798,7 +799,6 @@ def sweep_push(
             if t["survived"] and t["force_n"] >= max_force:  # the search stops at once
                 prog.advance(task, per_dir - counts[t["direction"]])
 
-        eng = _engine(engine, jobs, address, retries)
         try:
             res = do_sweep(cfg, on_start=start, on_done=done, engine=eng)
         except SweepError as exc:
@@ -865,6 +865,7 @@ def sweep_gait(
         n = len(gait_scenarios(cfg))  # every variant is validated before any run
     except SweepError as exc:
         _fail(str(exc))
+    eng = _engine(engine, jobs, address, retries)  # before any output: a bad engine option fails cleanly
     with _sweep_progress(not json_) as prog:
         task = prog.add_task("sweep-gait", total=n)
 
@@ -879,7 +880,6 @@ def sweep_gait(
                 highlight=False,
             )
 
-        eng = _engine(engine, jobs, address, retries)
         try:
             res = do_sweep(cfg, on_start=start, on_done=done, engine=eng)
         except KeyboardInterrupt:
@@ -974,6 +974,7 @@ def sweep_map(
         commit += " (with uncommitted changes)" if dirty else ""
     except (OSError, _sp.CalledProcessError):
         commit = "unknown (not a git checkout)"
+    eng = _engine(engine, jobs, address, retries)  # before any output: a bad engine option fails cleanly
     with _sweep_progress(not json_) as prog:
         task = prog.add_task("sweep-map", total=len(cells))
 
@@ -983,7 +984,6 @@ def sweep_map(
             prog.console.print(f"{cfg.x.key}={c['x']:g} {cfg.y.key}={c['y']:g}: {verdict}  ({c['run_dir']})",
                                soft_wrap=True, markup=False, highlight=False)
 
-        eng = _engine(engine, jobs, address, retries)
         try:
             res = do_map(cfg, engine=eng, on_done=done)
         except KeyboardInterrupt:
@@ -1057,6 +1057,7 @@ def collect_many(
                  for v in parse_variants(variant)]
     except SweepError as exc:
         _fail(str(exc))
+    eng = _engine(engine, jobs, address, retries)  # before any output: a bad engine option fails cleanly
     with _sweep_progress(not json_) as prog:
         task = prog.add_task("collect-many", total=len(specs))
 
@@ -1066,7 +1067,6 @@ def collect_many(
             prog.console.print(f"{r['variant']}: {r['samples']} of {r['samples_expected']} samples, {verdict}  "
                                f"({r['log']})", soft_wrap=True, markup=False, highlight=False)
 
-        eng = _engine(engine, jobs, address, retries)
         try:
             res = do_collect(specs, out_dir, engine=eng, on_done=done)
         except KeyboardInterrupt:
