@@ -188,7 +188,6 @@ def execute(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
         rec.update(status="error", reason=f"{type(exc).__name__}: {exc}".splitlines()[0], rc=None, report={})
         rec["run_s"] = time.monotonic() - t0
         return rec
-    rec["run_s"] = time.monotonic() - t0
     rec["rc"] = rc
     rec["report"] = report
     procs = report.get("processes", {})
@@ -204,6 +203,7 @@ def execute(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
             rec["status"] = "ok"
         except Exception as exc:
             rec.update(status="error", reason=f"reading the run's logs: {type(exc).__name__}: {exc}")
+    rec["run_s"] = time.monotonic() - t0  # the run's own time: launch, report, facts
     return rec
 
 

@@ -1053,7 +1053,9 @@ def format_map_doc(res: Mapping[str, Any], command: str, commit: str, date: str,
         format_map_table(res),
         "",
         f"Campaign: {s['runs']} runs (ran {s['ran']}, reused {s['reused']}, retried {s['retried']}, "
-        f"failed {s['failed']}), engine {s['engine']}.",
+        f"failed {s['failed']}), engine {s['engine']}."
+        + (f" The {s['reused']} reused cells are results kept in the --out folder from an earlier start of this "
+           "command over the same run specifications (same hashes)." if s["reused"] else ""),
         "",
     ])
 
