@@ -49,6 +49,7 @@ x-cluster: &cluster
     <<: *env
     RAY_AUTH_MODE: token
     RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:-}
+    RAY_worker_niceness: "0"   # Ray's default 15 starves the runs' processes behind other load
   restart: unless-stopped
 
 services:

@@ -226,6 +226,13 @@ def test_map_table_and_png(tmp_path: Path) -> None:
 # ---- real runs: the local pool and a local Ray cluster on loopback -------------------------
 
 
+LOG_TIMED = ("estimator_vel_rmse_m_s",)
+
+
+def _canon(d: dict[str, Any]) -> str:
+    return json.dumps(d, sort_keys=True)  # NaN -> NaN on both sides
+
+
 def _descendants() -> list[psutil.Process]:
     return psutil.Process().children(recursive=True)
 
@@ -275,12 +282,18 @@ def test_ray_and_local_pool_give_the_same_results_run_by_run(tmp_path: Path) -> 
         assert lr["status"] == rr["status"] == "ok", (lr.get("reason"), rr.get("reason"))
         assert lr["hash"] == rr["hash"]
         lrep, rrep = host_independent(lr["report"]), host_independent(rr["report"])
-        assert sorted(lrep) == sorted(rrep) and lrep == rrep
+        assert sorted(lrep) == sorted(rrep)
+        # one figure differs between two runs of one spec on one engine too (~1e-6 relative): the
+        # estimator's velocity RMSE; it is compared to 1e-4, every other value exactly (NaN == NaN)
+        for k in LOG_TIMED:
+            assert lrep.pop(k) == pytest.approx(rrep.pop(k), rel=1e-4, nan_ok=True), k
+        assert _canon(lrep) == _canon(rrep)
         assert lrep["duration_s"] == pytest.approx(1.5, abs=0.01)
         # the run folder came back from the worker, and its report is the one in the record
         rdir = Path(rr["run_dir"])
         assert {"truth.mcap", "run.mcap", "report.json", "result.json", "spec.json"} <= {p.name for p in rdir.iterdir()}
-        assert host_independent(json.loads((rdir / "report.json").read_text())) == rrep
+        kept = host_independent(json.loads((rdir / "report.json").read_text()))
+        assert _canon({k: v for k, v in kept.items() if k not in LOG_TIMED}) == _canon(rrep)
     assert lrecs[0]["endpoint"] != lrecs[1]["endpoint"]
     s = c.summary()
     assert (s["ran"], s["passed"], s["failed"], s["retried"]) == (2, 2, 0, 0) and s["overhead_s_per_run"] > 0

@@ -269,7 +269,7 @@ def _set_pdeathsig() -> None:  # pragma: no cover - runs in the child before exe
 
 def _pack(run_dir: Path) -> bytes:
     buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w:gz", compresslevel=1) as tar:
+    with tarfile.open(fileobj=buf, mode="w") as tar:  # the MCAP logs are compressed already
         for p in sorted(run_dir.iterdir()):
             tar.add(p, arcname=p.name)
     return buf.getvalue()
@@ -281,13 +281,14 @@ def _unpack(blob: bytes, run_dir: Path) -> None:
     for p in run_dir.iterdir():
         if p.name != "spec.json":
             shutil.rmtree(p) if p.is_dir() else p.unlink()
-    with tarfile.open(fileobj=io.BytesIO(blob), mode="r:gz") as tar:
+    with tarfile.open(fileobj=io.BytesIO(blob), mode="r") as tar:
         tar.extractall(run_dir, filter="data")
 
 
 def ray_task(spec_json: dict[str, Any]) -> dict[str, Any]:
     """Body of the Ray task: the launcher in a child process (dies with this worker), in a scratch
-    folder; returns the record with the folder as ``archive`` (tar.gz bytes)."""
+    folder; returns the record with the folder as ``archive`` (tar bytes)."""
+    t_start = time.time()
     scratch = Path(tempfile.mkdtemp(prefix="ultraslow-campaign-"))
     try:
         spec_file, run_dir, record_file = scratch / "spec.json", scratch / "run", scratch / "record.json"
@@ -308,9 +309,12 @@ def ray_task(spec_json: dict[str, Any]) -> dict[str, Any]:
             return {"status": "error", "reason": f"the launcher exited {child.returncode} without a record: "
                     f"{tail[0]}", "rc": child.returncode, "report": {}, "host": socket.gethostname()}
         rec = json.loads(record_file.read_text())
-        rec["task_s"] = time.monotonic() - t0
+        rec["launcher_s"] = time.monotonic() - t0  # the child: interpreter start, imports, the run
         rec["worker_pid"] = os.getpid()
+        t1 = time.monotonic()
         rec["archive"] = _pack(run_dir) if run_dir.is_dir() else b""
+        rec["pack_s"] = time.monotonic() - t1
+        rec["task_started_at"] = t_start  # [s, epoch] dispatch time = this - the driver's submit time
         return rec
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -327,6 +331,11 @@ class RayEngine:
             # (its Windows/macOS mode): then the GCS, raylet and workers all bind to loopback.
             os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
             os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+            # Ray starts its workers at nice 15; a run's simulator and controller are the work, and
+            # at nice 15 they starve behind any other load on the host (measured: minutes per run)
+            os.environ["RAY_worker_niceness"] = "0"
+            # on a loaded host the raylet's agents take long to start; wait instead of failing
+            os.environ.setdefault("RAY_agent_register_timeout_ms", "300000")
         try:
             import ray
             from ray._private import ray_constants
@@ -349,8 +358,17 @@ class RayEngine:
             ray_constants.ENABLE_RAY_CLUSTER = False  # ray imported before the variable was set
             # the cluster's logs and sockets live in a scratch folder removed at close()
             self.temp_dir = tempfile.mkdtemp(prefix="ultraslow-ray-")
-            self.ctx = ray.init(num_cpus=workers, num_gpus=0, _node_ip_address="127.0.0.1", _temp_dir=self.temp_dir,
-                                object_store_memory=100 * 1024 * 1024, **common)
+            try:
+                self.ctx = ray.init(num_cpus=workers, num_gpus=0, _node_ip_address="127.0.0.1",
+                                    _temp_dir=self.temp_dir, object_store_memory=100 * 1024 * 1024, **common)
+            except Exception as exc:
+                if ray.is_initialized():
+                    ray.shutdown()
+                raise CampaignError(
+                    f"--engine ray: the local Ray cluster did not start ({str(exc).splitlines()[0]}; its logs: "
+                    f"{self.temp_dir}); allowed: try again on a less loaded host, --engine local, or --address of "
+                    "a running cluster"
+                ) from None
             self.local_cluster = True
         self.start_s = time.monotonic() - t0
         self.session_dir = getattr(self.ctx, "address_info", {}).get("session_dir")
@@ -368,6 +386,7 @@ class RayEngine:
             t0 = time.monotonic()
             attempts: list[dict[str, Any]] = []
             while True:
+                submitted_at = time.time()
                 ref = self.remote.remote(spec.to_json())
                 with self.lock:
                     self.refs.add(ref)
@@ -392,8 +411,13 @@ class RayEngine:
                 rec["status"] = "error"
                 rec["reason"] = f"killed {len(attempts)} times; last: {rec.get('reason')}"
             archive = rec.pop("archive", b"")
+            t1 = time.monotonic()
             if archive:
                 _unpack(archive, run_dir)
+            rec["unpack_s"] = time.monotonic() - t1
+            rec["archive_bytes"] = len(archive)
+            if "task_started_at" in rec:
+                rec["dispatch_s"] = rec["task_started_at"] - submitted_at
             rec["attempts"] = attempts
             rec["engine_s"] = time.monotonic() - t0
             rec.setdefault("hash", spec.digest())
@@ -550,6 +574,10 @@ class Campaign:
             "wall_s": time.monotonic() - self.t0,
             "engine_start_s": getattr(self.engine, "start_s", 0.0),
             "overhead_s_per_run": (sum(overhead) / len(overhead)) if overhead else None,
+            "overhead_parts_s": {k: sum(r[k] for r in ran if k in r) / len(ran)
+                                 for k in ("dispatch_s", "pack_s", "unpack_s") if any(k in r for r in ran)}
+            | ({"launcher_start_s": sum(r["launcher_s"] - r["run_s"] for r in ran if "launcher_s" in r) / len(ran)}
+               if any("launcher_s" in r for r in ran) else {}),
             "overhead_s_max": max(overhead) if overhead else None,
         }
 
@@ -566,6 +594,9 @@ def format_summary(s: Mapping[str, Any]) -> str:
     """One line: the counts, the wall time and the engine's own overhead per run."""
     ov = s.get("overhead_s_per_run")
     ov_txt = "-" if ov is None else f"{ov:.2f} s (max {s['overhead_s_max']:.2f} s)"
+    parts = s.get("overhead_parts_s") or {}
+    if parts:
+        ov_txt += " = " + ", ".join(f"{k.removesuffix('_s')} {v:.2f} s" for k, v in parts.items()) + " + rest"
     line = (
         f"campaign ({s['engine']}): {s['runs']} runs: ran {s['ran']}, passed {s['passed']}, "
         f"not passed {s['not_passed']}, failed {s['failed']}, retried {s['retried']}, reused {s['reused']}; "

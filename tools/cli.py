@@ -793,7 +793,8 @@ def sweep_push(
             verdict = "survived" if t["survived"] else "failed"
             prog.console.print(
                 f"{t['direction']:8s} {t['force_n']:7.2f} N: fell {t['fell']}, two-leg hold {t['hold_s']:.2f} s, "
-                f"hold completed {t['hold_completed']} -> {verdict}  ({t['run_dir']})",
+                f"hold completed {t['hold_completed']} -> {verdict}{' (reused)' if t.get('reused') else ''}  "
+                f"({t['run_dir']})",
                 soft_wrap=True, markup=False, highlight=False,
             )
             if t["survived"] and t["force_n"] >= max_force:  # the search stops at once
@@ -876,7 +877,8 @@ def sweep_gait(
             prog.advance(task)
             verdict = "pass" if r["pass"] else "FAIL: " + ", ".join(r["failed"])
             prog.console.print(
-                f"{r['variant']} / {r['policy']}: {verdict}  ({r['run_dir']})", soft_wrap=True, markup=False,
+                f"{r['variant']} / {r['policy']}: {verdict}{' (reused)' if r.get('reused') else ''}  "
+                f"({r['run_dir']})", soft_wrap=True, markup=False,
                 highlight=False,
             )
 
