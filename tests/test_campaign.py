@@ -260,6 +260,7 @@ def _ray_engine(workers: int = 2, retries: int = 2) -> C.RayEngine:
     return C.RayEngine(workers=workers, retries=retries)
 
 
+@pytest.mark.timeout(600)  # a minute on an idle 2-core host; Ray's start is slow under load
 def test_ray_and_local_pool_give_the_same_results_run_by_run(tmp_path: Path) -> None:
     specs = [_spec(f"s{i}", (f"seed={i}",), dur=1.5, plots=False) for i in range(2)]
     local = LocalEngine(jobs=2)
@@ -320,8 +321,9 @@ def _safe_children(p: psutil.Process) -> list[psutil.Process]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_killing_a_ray_worker_mid_campaign_retries_its_run(tmp_path: Path) -> None:
-    specs = [_spec(f"s{i}", (f"seed={i}",), dur=4.0, plots=False) for i in range(3)]
+    specs = [_spec(f"s{i}", (f"seed={i}",), dur=2.0, plots=False) for i in range(3)]
     eng = _ray_engine(workers=2)
     done, killed = threading.Event(), []
     killer = threading.Thread(target=_kill_one_worker, args=(done, killed), daemon=True)
@@ -348,6 +350,7 @@ def test_killing_a_ray_worker_mid_campaign_retries_its_run(tmp_path: Path) -> No
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_interrupting_a_sweep_and_starting_it_again_reruns_only_unfinished_runs(tmp_path: Path) -> None:
     out = tmp_path / "gait"
     args = [sys.executable, "-m", "tools.cli", "sweep-gait", "--policies", "stand", "--duration", "1",

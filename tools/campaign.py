@@ -209,12 +209,17 @@ def execute(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
 
 def _exec_main(spec_file: str, run_dir: str, record_file: str) -> int:
     """``python -m tools.campaign SPEC RUN_DIR RECORD``: one run, its record as JSON (a Ray task's child)."""
-    spec = RunSpec.from_json(json.loads(Path(spec_file).read_text()))
-    rec = execute(spec, Path(run_dir))
     parent = os.environ.get("ULTRASLOW_WORKER_PID")
-    if parent and str(os.getppid()) != parent:  # the Ray worker died: nobody will read or clean up
-        shutil.rmtree(Path(spec_file).parent, ignore_errors=True)
-        return 130
+    rec: dict[str, Any] = {"status": "interrupted", "reason": "interrupted", "report": {}}
+    try:
+        spec = RunSpec.from_json(json.loads(Path(spec_file).read_text()))
+        rec = execute(spec, Path(run_dir))
+    except KeyboardInterrupt:  # outside launch's own handling (imports, facts)
+        pass
+    finally:
+        if parent and str(os.getppid()) != parent:  # the Ray worker died: nobody will read or clean up
+            shutil.rmtree(Path(spec_file).parent, ignore_errors=True)
+            return 130  # noqa: B012 - the record has no reader
     tmp = Path(record_file + ".tmp")
     tmp.write_text(json.dumps(rec))
     tmp.replace(record_file)
