@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from concurrent.futures import Future
@@ -344,9 +345,10 @@ def test_killing_a_ray_worker_mid_campaign_retries_its_run(tmp_path: Path) -> No
     assert "WorkerCrashedError" in retried[0]["attempts"][0]["reason"]
     s = c.summary()
     assert (s["runs"], s["ran"], s["passed"], s["retried"], s["failed"]) == (3, 3, 3, 1, 0)
-    # the killed attempt's launcher and its simulator/controller stopped on their own
+    # the killed attempt's launcher and its simulator/controller are gone, and so is its scratch folder
     for p in psutil.process_iter(["cmdline"]):
-        assert "ultraslow-campaign-" not in " ".join(p.info["cmdline"] or []), p.info["cmdline"]
+        assert C.SCRATCH_PREFIX not in " ".join(p.info["cmdline"] or []), p.info["cmdline"]
+    assert not list(Path(tempfile.gettempdir()).glob(f"{C.SCRATCH_PREFIX}{killed[0]}-*"))
 
 
 @pytest.mark.slow

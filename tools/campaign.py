@@ -290,11 +290,31 @@ def _unpack(blob: bytes, run_dir: Path) -> None:
         tar.extractall(run_dir, filter="data")
 
 
+SCRATCH_PREFIX = "ultraslow-campaign-"
+
+
+def sweep_scratch() -> list[str]:
+    """Remove the scratch folders of Ray workers that died (``ultraslow-campaign-<pid>-*``).
+
+    Ray kills a dead worker's whole process tree, the launcher child included, so nobody else
+    removes them. Returns the folders removed."""
+    import psutil
+
+    gone = []
+    for d in Path(tempfile.gettempdir()).glob(f"{SCRATCH_PREFIX}*-*"):
+        pid = d.name[len(SCRATCH_PREFIX):].split("-", 1)[0]
+        if pid.isdigit() and not psutil.pid_exists(int(pid)):
+            shutil.rmtree(d, ignore_errors=True)
+            gone.append(str(d))
+    return gone
+
+
 def ray_task(spec_json: dict[str, Any]) -> dict[str, Any]:
     """Body of the Ray task: the launcher in a child process (dies with this worker), in a scratch
     folder; returns the record with the folder as ``archive`` (tar bytes)."""
     t_start = time.time()
-    scratch = Path(tempfile.mkdtemp(prefix="ultraslow-campaign-"))
+    sweep_scratch()
+    scratch = Path(tempfile.mkdtemp(prefix=f"{SCRATCH_PREFIX}{os.getpid()}-"))
     try:
         spec_file, run_dir, record_file = scratch / "spec.json", scratch / "run", scratch / "record.json"
         spec_file.write_text(json.dumps(spec_json))
@@ -443,6 +463,8 @@ class RayEngine:
         self.pool.shutdown(wait=True, cancel_futures=True)
         if self.ray.is_initialized():
             self.ray.shutdown()
+        if self.local_cluster:
+            sweep_scratch()  # the local workers are gone now
         if self.temp_dir:
             shutil.rmtree(self.temp_dir, ignore_errors=True)
 
