@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from tools.docs import commit
+
 
 @dataclass(frozen=True)
 class BenchConfig:
@@ -610,21 +612,6 @@ MARKDOWN_KEYS = (
 )
 
 
-def _commit() -> str:
-    import subprocess
-
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True)
-    except OSError:
-        return "unknown (no git)"
-    if head.returncode != 0:
-        return "unknown (not a git checkout)"
-    return head.stdout.strip() + (" with uncommitted changes" if dirty.stdout.strip() else "")
-
-
 def _how_of(res: dict[str, Any], key: str) -> dict[str, Any]:
     """The ``_...`` entry that explains ``key`` (its ``how`` and ``target``)."""
     names = {
@@ -655,7 +642,7 @@ def to_markdown(res: dict[str, Any], command: str) -> str:
     lines = [
         "# Performance",
         "",
-        f"Written by `{command}` at commit {_commit()} on {date}; "
+        f"Written by `{command}` at commit {commit()} on {date}; "
         f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, Python {m.get('python', '?')}"
         f"{', quick (indicative only)' if res.get('quick') else ''}. "
         f"Host yardstick {res.get('host_yardstick_s', float('nan')):.4f} s (a larger one: a slower spell).",

@@ -990,12 +990,12 @@ def certify(
         for p, r in results.items():
             _print_certificate(p, r)
     if markdown is not None:
-        from tools.docgen import header
+        from tools.docs import write_doc
         from trainer.report import certificate_markdown
 
         markdown.parent.mkdir(parents=True, exist_ok=True)
-        markdown.write_text(header("Certified regions of the shipped networks") + "\n"
-                            + certificate_markdown(results, markdown.parent))
+        write_doc(markdown, "Certified regions of the networks", sys.argv[1:],
+                  certificate_markdown(results, markdown.parent))
         if not json_:
             typer.echo(f"wrote {markdown}")
     if not all(r.get("ok") for r in results.values()):
