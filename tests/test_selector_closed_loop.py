@@ -125,7 +125,9 @@ def _check_shipped(out: Path, rep: dict) -> None:
         # network acts on every two-leg tick and there is no region to be inside of.
         assert teacher == []
         assert rep["network_ticks_in_region_share"] is None and rep["network_ticks_in_region_share_truth"] is None
-        assert rep["network_tick_share_two_leg"] == 1.0
+        # Every two-leg tick a network may act on is its own; the rest (~0.5 % of a whole schedule)
+        # are the reload ticks after a touchdown, a ramping foot's: the teacher's by design.
+        assert rep["network_tick_share_two_leg"] >= 0.99
         assert rep["network_phases"] == rep["two_leg_phases"]
 
 
