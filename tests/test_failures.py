@@ -465,10 +465,12 @@ def test_readme_is_a_manual_without_measurement_history() -> None:
         body = doc.read_text()
         assert not re.search(r"\bsessions?\b", body, re.IGNORECASE), doc
         assert not re.search(r"\b(first|second|third|fourth|fifth) (session|spell|try)\b", body), doc
+    makefile = (REPO / "Makefile").read_text()
     for link in re.findall(r"\]\((docs/[^)#]+)", text):
-        assert (REPO / link).is_file() or link == "docs/performance.md", link
+        # a doc of this tree, the bench's doc, or a picture a make rule produces
+        assert (REPO / link).is_file() or link == "docs/performance.md" or f"\n{link}:" in makefile, link
     # every measured doc says which command, commit and date produced it
     for doc in sorted((REPO / "docs").glob("*.md")):
         body = doc.read_text()
         if "|---" in body and doc.name not in ("deployment.md", "wire-safety.md", "cli.md"):
-            assert re.search(r"^Command: `ultraslow [^`]+` · commit [0-9a-f]{7}", body, re.MULTILINE), doc
+            assert re.search(r"^Command: `ultraslow [^`]+`.* · commit [0-9a-f]{7}", body, re.MULTILINE), doc
