@@ -391,6 +391,6 @@ def test_report_summary_shows_an_unrecorded_key_as_a_dash() -> None:
 
     text = format_summary({"fell": False, "tick_cpu_us_p50": None, "sim_physics_us_p99": 812.5})
     lines = {ln.split()[0]: ln.split()[1] for ln in text.splitlines()}
-    assert lines == {"fell": "False", "tick_cpu_us_p50": "-", "sim_physics_us_p99": "812.5"}
+    assert lines == {"outcome": "ok", "fell": "False", "tick_cpu_us_p50": "-", "sim_physics_us_p99": "812.5"}
     both = format_side_by_side({"tick_cpu_us_p50": None}, {"tick_cpu_us_p50": 640.0}, ["old", "new"])
     assert both.splitlines()[1].split() == ["tick_cpu_us_p50", "-", "640"]
