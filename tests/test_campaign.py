@@ -143,6 +143,19 @@ def test_an_interrupted_campaign_reruns_only_the_unfinished_runs(tmp_path: Path)
     assert (s["runs"], s["ran"], s["reused"], s["passed"], s["interrupted"]) == (4, 2, 2, 4, 0)
 
 
+def test_a_late_lockstep_run_is_flagged(tmp_path: Path) -> None:
+    class Late(FakeEngine):
+        def submit(self, spec: RunSpec, run_dir: Path) -> Future[dict[str, Any]]:
+            fut = super().submit(spec, run_dir)
+            fut.result()["report"].update(deadline_miss_rate=0.001 if spec.label == "late" else 0.0, scenario="b")
+            return fut
+
+    c = Campaign(tmp_path, Late())
+    c.run_all([_spec("late"), _spec("ok", ("seed=1",))])
+    assert c.summary()["late_lockstep"] == ["late"]
+    assert "1 lockstep runs missed a lockstep deadline" in C.format_summary(c.summary())
+
+
 def test_a_failed_run_is_recorded_with_its_reason(tmp_path: Path) -> None:
     specs = [_spec("good"), _spec("bad", ("seed=5",))]
     c = Campaign(tmp_path, FakeEngine({"bad": ["error"]}))

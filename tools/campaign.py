@@ -174,7 +174,7 @@ def execute(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
     t0 = time.monotonic()
     endpoint = free_tcp_endpoint()
     rec: dict[str, Any] = {"hash": spec.digest(), "label": spec.label, "params": dict(spec.params),
-                           "host": socket.gethostname(), "endpoint": endpoint}
+                           "host": socket.gethostname(), "endpoint": endpoint, "clock": spec.clock}
     try:
         sc = scenario_from_dict(dict(spec.scenario))
         report, rc = launch(RunOptions(
@@ -382,18 +382,25 @@ class RayEngine:
         else:
             ray_constants.ENABLE_RAY_CLUSTER = False  # ray imported before the variable was set
             # the cluster's logs and sockets live in a scratch folder removed at close()
-            self.temp_dir = tempfile.mkdtemp(prefix="ultraslow-ray-")
-            try:
-                self.ctx = ray.init(num_cpus=workers, num_gpus=0, _node_ip_address="127.0.0.1",
-                                    _temp_dir=self.temp_dir, object_store_memory=100 * 1024 * 1024, **common)
-            except Exception as exc:
-                if ray.is_initialized():
-                    ray.shutdown()
-                raise CampaignError(
-                    f"--engine ray: the local Ray cluster did not start ({str(exc).splitlines()[0]}; its logs: "
-                    f"{self.temp_dir}); allowed: try again on a less loaded host, --engine local, or --address of "
-                    "a running cluster"
-                ) from None
+            # On a loaded host the raylet may give up waiting for its metrics agent (a fixed timeout in
+            # Ray): one more try before failing, the first try's folder removed.
+            for attempt in (1, 2):
+                self.temp_dir = tempfile.mkdtemp(prefix="ultraslow-ray-")
+                try:
+                    self.ctx = ray.init(num_cpus=workers, num_gpus=0, _node_ip_address="127.0.0.1",
+                                        _temp_dir=self.temp_dir, object_store_memory=100 * 1024 * 1024, **common)
+                    break
+                except Exception as exc:
+                    if ray.is_initialized():
+                        ray.shutdown()
+                    if attempt == 1:
+                        shutil.rmtree(self.temp_dir, ignore_errors=True)
+                        continue
+                    raise CampaignError(
+                        f"--engine ray: the local Ray cluster did not start, twice ({str(exc).splitlines()[0]}; its "
+                        f"logs: {self.temp_dir}); allowed: try again on a less loaded host, --engine local, or "
+                        "--address of a running cluster"
+                    ) from None
             self.local_cluster = True
         self.start_s = time.monotonic() - t0
         self.session_dir = getattr(self.ctx, "address_info", {}).get("session_dir")
@@ -598,6 +605,11 @@ class Campaign:
             "failed_runs": [{"label": r.get("label"), "reason": r.get("reason"), "run_dir": r.get("run_dir")}
                             for r in done if r.get("status") != "ok"],
             "interrupted": len(recs) - len(done),
+            # a lockstep run that missed a lockstep deadline applied a late command: its result then
+            # depends on the host's load, and two engines (or two starts) may disagree on it
+            "late_lockstep": [r.get("label") for r in done if (r.get("report") or {}).get("deadline_miss_rate")
+                              and (r.get("report") or {}).get("scenario") is not None and r.get("clock", "lockstep")
+                              == "lockstep"],
             "wall_s": time.monotonic() - self.t0,
             "engine_start_s": getattr(self.engine, "start_s", 0.0),
             "overhead_s_per_run": (sum(overhead) / len(overhead)) if overhead else None,
@@ -629,6 +641,9 @@ def format_summary(s: Mapping[str, Any]) -> str:
         f"not passed {s['not_passed']}, failed {s['failed']}, retried {s['retried']}, reused {s['reused']}; "
         f"wall {s['wall_s']:.1f} s (engine start {s['engine_start_s']:.1f} s); engine overhead per run {ov_txt}"
     )
+    if s.get("late_lockstep"):
+        line += (f"\n  warning: {len(s['late_lockstep'])} lockstep runs missed a lockstep deadline (their results "
+                 f"depend on the host's load): {', '.join(map(str, s['late_lockstep']))}")
     for f in s.get("failed_runs", []):
         line += f"\n  failed: {f['label']}: {f['reason']} ({f['run_dir']})"
     return line
