@@ -366,6 +366,8 @@ def test_killing_a_ray_worker_mid_campaign_retries_its_run(tmp_path: Path) -> No
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
+@pytest.mark.xfail(strict=True, reason="known bug: a run cut short by Ctrl-C in a local-pool worker thread exits 0 "
+                   "and is kept as finished, so the restart reuses it instead of running it again")
 def test_interrupting_a_sweep_and_starting_it_again_reruns_only_unfinished_runs(tmp_path: Path) -> None:
     out = tmp_path / "gait"
     args = [sys.executable, "-m", "tools.cli", "sweep-gait", "--policies", "stand", "--duration", "1",

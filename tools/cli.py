@@ -702,7 +702,15 @@ RetriesOpt = Annotated[
 
 
 def _engine(engine: str, jobs: int, address: str | None, retries: int) -> Any:
+    import signal
+    import threading
+
     from tools.campaign import CampaignError, make_engine
+
+    # Ctrl-C stops the campaign even when it was started with SIGINT ignored (a background job of a
+    # non-interactive shell), as `ultraslow run` does: finished runs are kept, the rest run next time.
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
     try:
         return make_engine(engine, jobs=jobs, address=address, workers=jobs, retries=retries)
