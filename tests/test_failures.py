@@ -73,7 +73,9 @@ def test_lockstep_run_ends_soon_after_the_controller_is_killed(tmp_path: Path) -
         with open(out / name, "rb") as f:
             n = sum(1 for _ in make_reader(f).iter_messages(log_time_order=True))
         assert n == sum(1 for _ in read_messages(out / name)) > 100, name
-    assert rep.get("logs_recovered") == ["run.mcap"] and rep["logs_cut"] == []
+    # The controller's log is written by its own writer process (go2.logwriter), which finishes the
+    # file when the controller dies; a log cut all the same is recovered by `run` and listed here.
+    assert rep.get("logs_recovered") in (None, [], ["run.mcap"]) and rep["logs_cut"] == []
 
 
 @pytest.mark.timeout(900)
@@ -148,7 +150,7 @@ def test_sweep_gait_exits_nonzero_when_a_run_misses_its_targets(monkeypatch: pyt
     import tools.sweep
     from tools.cli import app
 
-    def fake(cfg, on_start=None, on_done=None):  # type: ignore[no-untyped-def]
+    def fake(cfg, on_start=None, on_done=None, engine=None):  # type: ignore[no-untyped-def]
         rows = [{"variant": "seed0", "policy": p, "pass": False, "failed": ["steps"], "rc": 0, "run_dir": "x"}
                 for p in ("nn", "vbl")]
         return {"rows": rows, "table_md": "| table |"}
@@ -437,7 +439,7 @@ def test_sweep_gait_writes_its_doc_headed_by_command_commit_and_date(monkeypatch
     from tools.cli import app
     from tools.docs import commit
 
-    def fake(cfg, on_start=None, on_done=None):  # type: ignore[no-untyped-def]
+    def fake(cfg, on_start=None, on_done=None, engine=None):  # type: ignore[no-untyped-def]
         rows = [{"variant": "seed0", "policy": "vbl", "pass": True, "failed": [], "rc": 0, "run_dir": "x"}]
         return {"rows": rows, "table_md": "| variant | policy |\n|---|---|\n| seed0 | vbl |"}
 

@@ -509,7 +509,13 @@ def bench_trainer(cfg: BenchConfig, data: BenchData) -> dict[str, Any]:
     x, y = data.x, data.y
     k = cfg.admm_iters
     roa = RoaConfig(n_verify=300 if cfg.quick else 1000)
-    acfg = AdmmConfig(epochs=10 if cfg.quick else 100, max_iter=k, min_iter=k, scales=cfg.certify_scales[0],
+    shipped = SHIPPED_MODELS / "rflh.npz"
+    scales = cfg.certify_scales
+    if shipped.is_file():  # the layer scales the shipped network was trained and certified at
+        stored = (load_model(shipped)[2].get("certify") or {}).get("vbar_scales")
+        if stored:
+            scales = [tuple(float(v) for v in sc) for sc in stored]
+    acfg = AdmmConfig(epochs=10 if cfg.quick else 100, max_iter=k, min_iter=k, scales=scales[0],
                       roa=roa, final_certificate=False)
     if data.start is None:
         w, _hist = pretrain(x, y, PretrainConfig(epochs=cfg.pretrain_epochs, patience=10))
@@ -524,9 +530,8 @@ def bench_trainer(cfg: BenchConfig, data: BenchData) -> dict[str, Any]:
         f"{row['status']} ({row['solver']}, {row.get('sdp_solves', 1)} solve(s), {row['sdp_seconds']:.1f} s)"
         for row in res.log
     )
-    # certify_s: the certificate of the shipped rflh network (the one a user re-derives) at fixed
-    # layer scales, so the figure is real SDP solves with verification.
-    shipped = SHIPPED_MODELS / "rflh.npz"
+    # certify_s: the certificate of the shipped rflh network (the one a user re-derives) at its
+    # layer scales on its nominal plant, so the figure is a real SDP solve with verification.
     if shipped.is_file():
         pol, _c, meta = load_model(shipped)
         nm = meta["nominal_model"]
@@ -538,7 +543,7 @@ def bench_trainer(cfg: BenchConfig, data: BenchData) -> dict[str, Any]:
         cplants = plants
         what = "the bench's own network"
     t0 = time.perf_counter()
-    cert = quiet(certify_network, policy_problem(pol, cplants, roa, SAFETY_BOX), cfg.certify_scales, False)
+    cert = quiet(certify_network, policy_problem(pol, cplants, roa, SAFETY_BOX), scales, False)
     certify_s = time.perf_counter() - t0
     return {
         "phase2_macro_iter_s": float(np.median(per_iter)) if per_iter else float("nan"),
@@ -547,7 +552,7 @@ def bench_trainer(cfg: BenchConfig, data: BenchData) -> dict[str, Any]:
             "how": f"{data.what}; start: {start_note}, {acfg.epochs} full-batch Adam epochs per macro-iteration, "
             f"{k} macro-iteration(s) (median of their seconds, Adam + (Q, L) SDP; SDP steps: {sdp}; the initial "
             f"certificate and (Q, L) step, not counted, {res.init.get('seconds', float('nan')):.1f} s); certify = "
-            f"certify_network of {what} at (s1, s2) {cfg.certify_scales} incl. verification; accepted: "
+            f"certify_network of {what} on its nominal plant at (s1, s2) {scales} incl. verification; accepted: "
             f"{cert.feasible} ({cert.reason or cert.status})",
             "target": "<= 5 s (paper: ~20 s in MATLAB)",
         },

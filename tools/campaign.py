@@ -65,6 +65,9 @@ class CampaignError(ValueError):
 def host_independent(report: Mapping[str, Any]) -> dict[str, Any]:
     """The report without :data:`HOST_KEYS` and host-dependent parts (what two engines must agree on)."""
     out = {k: v for k, v in report.items() if k not in HOST_KEYS and not k.startswith("host")}
+    if isinstance(out.get("processes"), dict):  # how each process ended, without its pid
+        out["processes"] = {name: {k: v for k, v in p.items() if k != "pid"} if isinstance(p, dict) else p
+                            for name, p in out["processes"].items()}
     return out
 
 
