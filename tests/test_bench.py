@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -97,6 +98,7 @@ def test_markdown_table_is_headed_by_command_commit_and_date() -> None:
     }
     md = to_markdown(res, "ultraslow bench --markdown docs/performance.md")
     head = md.splitlines()[2]
-    assert "`ultraslow bench --markdown docs/performance.md`" in head and "commit" in head and "UTC" in head
+    assert head.startswith("Command: `ultraslow bench --markdown docs/performance.md` · commit ")
+    assert time.strftime("%Y-%m-%d", time.gmtime()) in head
     assert "| `step_cpu_us_p50` | 250 | p50 <= 300, p99 <= 700 | replay / in process |" in md
     assert "| vbl_four_leg | 10 | 250 | 600 | 900 |" in md

@@ -232,7 +232,7 @@ def test_map_table_and_png(tmp_path: Path) -> None:
     assert lines[0] == "| payload_kg \\ push force [N] | 0 | 1 | 2 |"
     assert lines[2] == "| 1 | pass 0.01 | pass 0.02 | FAIL (fell) 0.03 |"  # largest y first
     doc = format_map_doc(res, "ultraslow sweep-map --x a", "abc123", "2026-01-01 00:00 UTC", "m.png")
-    assert doc.splitlines()[5] == "ultraslow sweep-map --x a" and "commit abc123, 2026-01-01" in doc
+    assert doc.splitlines()[2] == "Command: `ultraslow sweep-map --x a` · commit abc123 · 2026-01-01 00:00 UTC"
     plot_map(res, tmp_path / "m.png")
     assert 1000 < (tmp_path / "m.png").stat().st_size < 200_000
 

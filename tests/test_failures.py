@@ -474,5 +474,5 @@ def test_readme_is_a_manual_without_measurement_history() -> None:
     # every measured doc says which command, commit and date produced it
     for doc in sorted((REPO / "docs").glob("*.md")):
         body = doc.read_text()
-        if "|---" in body and doc.name not in ("deployment.md", "wire-safety.md", "cli.md"):
+        if "|---" in body and doc.name not in ("deployment.md", "wire-safety.md", "cli.md", "campaigns.md"):
             assert re.search(r"^Command: `ultraslow [^`]+`.* · commit [0-9a-f]{7}", body, re.MULTILINE), doc

@@ -21,7 +21,6 @@ from trainer.network import (
 )
 
 
-
 def _chain(n_pairs: int, seed: int = 1):
     """n_pairs double integrators [p; v] with mixed inputs, ZOH at 500 Hz, and a DLQR teacher."""
     rng = np.random.default_rng(seed)

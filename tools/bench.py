@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from tools.docs import commit
+from tools.docs import header
 
 
 @dataclass(frozen=True)
@@ -640,14 +640,10 @@ def _how_of(res: dict[str, Any], key: str) -> dict[str, Any]:
 
 def to_markdown(res: dict[str, Any], command: str) -> str:
     """The measured table of a bench result, headed by the command, the commit and the date."""
-    import datetime
-
     m = res.get("machine", {})
-    date = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines = [
-        "# Performance",
+        header("Performance", command.split()[1:]).rstrip("\n"),
         "",
-        f"Written by `{command}` at commit {commit()} on {date}; "
         f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, Python {m.get('python', '?')}"
         f"{', quick (indicative only)' if res.get('quick') else ''}. "
         f"Host yardstick {res.get('host_yardstick_s', float('nan')):.4f} s (a larger one: a slower spell).",

@@ -1036,13 +1036,9 @@ def format_map_doc(res: Mapping[str, Any], command: str, commit: str, date: str,
     return "\n".join([
         f"# Robustness map: {_axis_label(res['x']['key'])} x {_axis_label(res['y']['key'])}",
         "",
-        "Written by:",
+        f"Command: `{command}` · commit {commit} · {date}",
         "",
-        "```",
-        command,
-        "```",
-        "",
-        f"commit {commit}, {date}. Policy {res['policy']}, pair {res['pair']} held {res['hold_s']:g} s after a "
+        f"Policy {res['policy']}, pair {res['pair']} held {res['hold_s']:g} s after a "
         f"{res['settle_s']:g} s settle; push {res['direction']} {res['push_duration_s']:g} s long, "
         f"{res['push_at_s']:g} s into the hold. Lockstep runs.",
         "",

@@ -54,11 +54,15 @@ def certificate_markdown(results: dict[str, dict], out_dir: Path) -> str:
     lines += ["", "## Plants beyond the nominal one", "",
               "Does each certificate's own (P, Λ) also certify the plants the gait meets (`trainer.family`: the "
               "support line moved ±10 cm along and across, +2 kg at 5 cm off the CoM ahead, behind, left, right; "
-              "then the same family halved, up to three times)? Certified decay rate at each vertex [1/s]:", ""]
+              "then the same family halved, up to three times)? Certified decay rate at each vertex [1/s]. A network "
+              "whose file records a family was certified jointly over it instead (one (P, Λ) for every vertex):", ""]
     for r in results.values():
         fam = r.get("family") or {}
         if fam.get("family"):
-            lines.append(f"* {r.get('pair')}: certified over {fam['family']}.")
+            f = fam["family"]
+            lines.append(f"* {r.get('pair')}: certified over the support line "
+                         f"±{f['support_line_offset_m'] * 100:.3g} cm and +{f['added_mass_kg'][1]:g} kg at "
+                         f"{f['com_offset_m'] * 100:.3g} cm ({fam.get('method')}).")
         for t in fam.get("tried", []):
             f = t["family"]
             cells = ", ".join(f"{v['name']} {_g(v['sigma_cert_per_s'])}" for v in t["vertices"][1:])
