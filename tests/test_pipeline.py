@@ -109,7 +109,7 @@ def _yaml(tmp_path: Path, text: str) -> Path:
 @pytest.mark.parametrize(
     ("text", "match"),
     [
-        ("rhoo: 1\n", r"unknown field 'rhoo'; allowed: val_fraction, pretrain_epochs"),
+        ("rhoo: 1\n", r"unknown field 'rhoo'; allowed: val_fraction, init_model, pretrain_epochs"),
         ("rho: fast\n", "field rho is 'fast', expected a finite number"),
         ("max_iter: 2.5\n", "field max_iter is 2.5, expected an integer"),
         ("rho: -1\n", "rho: -1.0, expected > 0"),
