@@ -4,8 +4,8 @@
 inside a Python wrapper (type checks, an ``errstate`` context) that costs 8-25 µs a call, far more
 than the solve itself for the 3 × 3 to 24 × 24 systems the controller and the estimator solve
 every tick. These functions call the same routine through ``scipy.linalg.lapack`` (~2 µs): same
-algorithm, same values (bit for bit on this project's numpy/scipy wheels, checked by replaying
-recorded runs, ``ultraslow replay``), and ``numpy.linalg.LinAlgError`` for a singular matrix as
+algorithm, the same values to rounding (numpy and scipy each load their own OpenBLAS; where their
+kernels for the CPU agree, bit for bit), and ``numpy.linalg.LinAlgError`` for a singular matrix as
 numpy raises. Results are fresh arrays; the inputs are not changed (gesv works on copies).
 """
 

@@ -1,4 +1,5 @@
-"""go2.gesv: LAPACK's gesv called directly gives numpy.linalg's values bit for bit."""
+"""go2.gesv: LAPACK's gesv called directly gives numpy.linalg's values (to rounding: numpy and
+scipy each load their own OpenBLAS, whose kernels for a CPU may differ in the last bits)."""
 
 from __future__ import annotations
 
@@ -14,12 +15,16 @@ sizes = st.sampled_from([3, 6, 12, 24])
 
 @settings(max_examples=80, deadline=None)
 @given(sizes, st.integers(0, 2**32 - 1), st.integers(0, 3))
-def test_solve_and_inv_are_numpys_bit_for_bit(n: int, seed: int, k: int) -> None:
+def test_solve_and_inv_are_numpys_to_rounding(n: int, seed: int, k: int) -> None:
     rng = np.random.default_rng(seed)
     A = rng.standard_normal((n, n)) * 10.0 ** rng.uniform(-3, 3)
     b = rng.standard_normal(n) if k == 0 else rng.standard_normal((n, k))
-    np.testing.assert_array_equal(gesv.solve(A, b), np.linalg.solve(A, b))
-    np.testing.assert_array_equal(gesv.inv(A), np.linalg.inv(A))
+    tol = 1e-13 * np.linalg.cond(A)  # two LU factorisations differ by at most ~cond(A)·eps
+    x, x_np = gesv.solve(A, b), np.linalg.solve(A, b)
+    assert np.max(np.abs(x - x_np)) <= tol * np.max(np.abs(x_np))
+    Ai, Ai_np = gesv.inv(A), np.linalg.inv(A)
+    assert np.max(np.abs(Ai - Ai_np)) <= tol * np.max(np.abs(Ai_np))
+    assert np.max(np.abs(A @ x - b)) <= 1e-12 * np.linalg.norm(A, np.inf) * np.max(np.abs(x)) * n
     assert gesv.solve(A, b).shape == b.shape
 
 
