@@ -8,11 +8,12 @@ import scipy.linalg
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_network import _chain, _data  # the double-integrator chain and its LQR data
 
 from go2.constants import CONTROL_DT
 from trainer.admm import AdmmConfig, admm_train
-from trainer.certificate import loop_transform, operator_form, sample_ellipsoid, stack_operator, zoh
-from trainer.network import PretrainConfig, output_scale, pretrain, scale_dataset, tied_operator_torch
+from trainer.certificate import loop_transform, operator_form, sample_ellipsoid, stack_operator
+from trainer.network import PretrainConfig, pretrain, tied_operator_torch
 from trainer.roa import (
     LmiSpec,
     NnProblem,
@@ -28,33 +29,6 @@ from trainer.roa import (
     sigma_from_beta,
     solve_nn_at,
 )
-
-
-def _chain(n_pairs: int, seed: int = 1):
-    """n_pairs double integrators [p; v] with mixed inputs, ZOH at 500 Hz, and a DLQR teacher."""
-    rng = np.random.default_rng(seed)
-    n = 2 * n_pairs
-    A = np.zeros((n, n))
-    A[:n_pairs, n_pairs:] = np.eye(n_pairs)
-    B = np.zeros((n, n_pairs))
-    B[n_pairs:] = (rng.normal(size=(n_pairs, n_pairs)) + 3 * np.eye(n_pairs)) / 15.0
-    Ad, Bd = zoh(A, B, CONTROL_DT)
-    box = np.concatenate([np.full(n_pairs, 0.3), np.full(n_pairs, 4.0)])
-    Q = np.diag(100.0 / box**2)
-    R = 1e-4 * np.eye(n_pairs)
-    P = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R)
-    K = np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
-    return Ad, Bd, K, box
-
-
-def _data(K: np.ndarray, box: np.ndarray, n: int, seed: int):
-    rng = np.random.default_rng(seed)
-    e = rng.uniform(-1, 1, size=(n, len(box))) * box * 0.3
-    du = -e @ K.T
-    du_scale = output_scale(du)
-    x, y = scale_dataset(e, du, box, du_scale)
-    return x, y, du_scale
-
 
 CFG = RoaConfig(force_rows=False, n_verify=2000)
 
