@@ -232,6 +232,9 @@ def _one_line(exc: BaseException) -> str:
     return first
 
 
+_CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
+
+
 def _zenoh_config(cfg: LinkConfig, role: Literal["sim", "client"]) -> zenoh.Config:
     """Zenoh session config for the simulator (``sim``) or anyone that connects (``client``)."""
     zc = zenoh.Config()
@@ -246,6 +249,11 @@ def _zenoh_config(cfg: LinkConfig, role: Literal["sim", "client"]) -> zenoh.Conf
             zc.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     else:
         zc.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    if role == "client":
+        # A side that starts before the simulator listens keeps trying: Zenoh's default backoff
+        # (1 s doubling to 4 s) can sleep through a whole short lockstep run; 0.1 s to 0.5 s costs
+        # nothing on a local link.
+        zc.insert_json5("connect/retry", json.dumps(_CONNECT_RETRY))
     return zc
 
 

@@ -104,6 +104,33 @@ def test_lockstep_faults_never_wait_out_a_timeout(tmp_path: Path) -> None:
     assert all(a.t_s <= b.t_s for a, b in zip(seen, seen[1:], strict=False))
 
 
+@pytest.mark.timeout(300)
+def test_progress_follows_a_simulator_that_starts_late(tmp_path: Path) -> None:
+    """The truth listener opens before the simulator listens (``launch`` starts it right after the
+    processes); a short run that begins seconds later, in a gap of Zenoh's default reconnect
+    backoff (1, 2, 4 s), is still followed to its end."""
+    import threading
+
+    from tools.run import _TruthWatch, free_tcp_endpoint
+
+    endpoint = free_tcp_endpoint()
+    watch = _TruthWatch(endpoint, 0.6)
+    try:
+        time.sleep(3.2)  # the default backoff tries at 0, 1, 3 and 7 s
+        opts = RunOptions(scenario=load_scenario("balance", [], seed=None), policy="stand", duration_s=0.6,
+                          out_dir=tmp_path / "late", endpoint=endpoint, plots=False)
+        th = threading.Thread(target=launch, args=(opts,))
+        th.start()
+        while th.is_alive():
+            watch.poll()
+            time.sleep(0.1)
+        th.join()
+        final = watch.poll()
+    finally:
+        watch.close()
+    assert final.t_s == pytest.approx(0.6, abs=0.01) and final.support == "4 legs"
+
+
 def test_progress_counts_two_leg_phases() -> None:
     pr = Progress(duration_s=10.0)
     four, two, three = [True] * 4, [False, True, True, False], [True, True, True, False]

@@ -99,18 +99,33 @@ class Progress:
 
 
 class _TruthWatch:
-    """Follows the simulator's truth side channel for :class:`Progress` (never fails the run)."""
+    """Follows the simulator's truth side channel for :class:`Progress` (never fails the run).
+
+    The simulator is started just before and may take seconds to listen (importing MuJoCo on a
+    slow host): until it does, each poll tries to connect again, at most twice a second.
+    """
+
+    _RETRY_S = 0.5  # [s] between connection attempts
 
     def __init__(self, endpoint: str, duration_s: float) -> None:
+        self.progress = Progress(duration_s=duration_s)
+        self._endpoint = endpoint
+        self._listener = None
+        self._next_try = 0.0
+        self._connect()
+
+    def _connect(self) -> None:
         from go2.transport import LinkConfig, TransportError, TruthListener
 
-        self.progress = Progress(duration_s=duration_s)
+        self._next_try = time.monotonic() + self._RETRY_S
         try:
-            self._listener: TruthListener | None = TruthListener(LinkConfig(connect=(endpoint,)))
+            self._listener = TruthListener(LinkConfig(connect=(self._endpoint,)))
         except TransportError:
             self._listener = None
 
     def poll(self) -> Progress:
+        if self._listener is None and time.monotonic() >= self._next_try:
+            self._connect()
         if self._listener is not None:
             import orjson
 
@@ -124,6 +139,7 @@ class _TruthWatch:
     def close(self) -> None:
         if self._listener is not None:
             self._listener.close()
+            self._listener = None
 
 
 def launch(
