@@ -7,14 +7,11 @@ signals and the MCAP log.
 
 from __future__ import annotations
 
-import base64
 import json
 import struct
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -22,13 +19,12 @@ import numpy as np
 from go2 import wire
 from go2.constants import TICK_UNIT_S
 from go2.logwriter import LogWriter
-from go2.mcaplog import log_array as _arr
 from go2.procinfo import StopOnSignals, peak_rss_mb, precise_timers, prompt_threads, quiet_gc, report_io_threads
 from go2.scenario import Scenario, scenario_to_dict
 from go2.transport import CAN_ID_STATE_HEADER, ControllerLink, FaultyLink, LinkConfig, fault_config_for
 
 from .collect import CollectConfig
-from .core import Controller, ControllerConfig, JointCommand, Mode
+from .core import Controller, ControllerConfig, Mode
 from .faults import FaultRules, FaultRulesConfig
 from .ticklog import TickPacker
 
@@ -81,55 +77,6 @@ class _ArrivalClockLink(ControllerLink):
         for p in out:
             self._note(p)
         return out
-
-
-def _tick_records(
-    msg: wire.State, payload: bytes, seq: int, cmd_payload: bytes, jc: JointCommand, lat_us: float, cpu_us: float,
-    faults: list[dict], footholds: bytes | None, records: dict[str, dict | Callable[[], dict]],
-) -> list[tuple[str, dict | Callable[[], dict]]]:
-    """One tick's log records, in the order they are stored: /fault decisions, new footholds,
-    the state and the command (decoded values and raw wire bytes), the tick's timing, then the
-    controller's own records (:meth:`Controller.take_log_later`); the costly ones as functions
-    that build them. The reference of the log's layout: the control loop sends the same tick as
-    one frame to the writer process (:class:`controller.ticklog.TickPacker`), which rebuilds these
-    records from it byte for byte (``tests/test_ticklog.py``)."""
-    out: list[tuple[str, dict | Callable[[], dict]]] = [("/fault", rec) for rec in faults]
-    if footholds is not None:
-        out.append(("/footholds", {"raw": footholds.decode()}))
-    out.append(("/lowstate", partial(_lowstate_record, msg, payload)))
-    out.append(("/lowcmd", partial(_lowcmd_record, msg, seq, cmd_payload, jc)))
-    out.append(("/timing", {"recv_to_send_us": lat_us, "cpu_us": cpu_us, "state_seq": msg.seq}))
-    out.extend(records.items())
-    return out
-
-
-def _lowstate_record(msg: wire.State, payload: bytes) -> dict:
-    return {
-        "seq": msg.seq,
-        "tick": msg.tick,
-        "raw": base64.b64encode(payload).decode(),
-        "q": _arr(msg.q),
-        "dq": _arr(msg.dq),
-        "tau": _arr(msg.tau),
-        "flags": np.asarray(msg.flags),
-        "quat": _arr(msg.quat),
-        "gyro": _arr(msg.gyro),
-        "acc": _arr(msg.acc),
-        "foot_force": _arr(msg.foot_force),
-    }
-
-
-def _lowcmd_record(msg: wire.State, seq: int, cmd_payload: bytes, jc: JointCommand) -> dict:
-    return {
-        "seq": seq,
-        "ack": msg.seq,
-        "raw": base64.b64encode(cmd_payload).decode(),
-        "p_des": _arr(jc.p_des),
-        "v_des": _arr(jc.v_des),
-        "kp": _arr(jc.kp),
-        "kd": _arr(jc.kd),
-        "t_ff": _arr(jc.t_ff),
-    }
 
 
 #: The certified networks shipped with the package (one per pair: lfrh.npz, rflh.npz).

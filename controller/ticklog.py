@@ -70,7 +70,8 @@ class TickPacker:
         footholds: bytes | None,
         records: dict[str, dict | Callable[[], dict]],
     ) -> bytes:
-        """The frame of one tick: what :func:`controller.main._tick_records` logs, as raw values."""
+        """The frame of one tick: its records (the state, the command, the timing, the
+        controller's own) as raw values."""
         b = self._block
         b[0] = lat_us
         b[1] = cpu_us
@@ -179,8 +180,9 @@ def _unpack_record(code: Any, block: np.ndarray) -> dict:
 
 
 def unpack(data: bytes) -> tuple[float, list[tuple[str, dict]]]:
-    """A frame's body (without its length prefix) as ``(t, [(topic, message), ...])``: the records
-    of :func:`controller.main._tick_records` for that tick, built."""
+    """A frame's body (without its length prefix) as ``(t, [(topic, message), ...])``: the tick's
+    records, built, in the order they are stored (/fault decisions, new footholds, /lowstate,
+    /lowcmd, /timing, then the controller's own records)."""
     t, state_seq, payload, seq, cmd_payload, faults, footholds, block_b, topics = pickle.loads(data)
     block = np.frombuffer(block_b, dtype=np.float64)
     out: list[tuple[str, dict]] = [("/fault", rec) for rec in faults]

@@ -3,6 +3,7 @@ same records as the in-process log, and the log survives a ``kill -9`` of either
 
 from __future__ import annotations
 
+import base64
 import os
 import signal
 import subprocess
@@ -14,15 +15,36 @@ import numpy as np
 import orjson
 
 from controller.core import Controller, ControllerConfig
-from controller.main import SHIPPED_MODELS_DIR, _tick_records
-from controller.ticklog import TickPacker, unpack
+from controller.main import SHIPPED_MODELS_DIR
+from controller.ticklog import TickPacker, lowstate_record, unpack
 from go2 import wire
 from go2.logwriter import LogWriter
-from go2.mcaplog import encode_message, read_messages, read_metadata
+from go2.mcaplog import encode_message, log_array, read_messages, read_metadata
 from go2.scenario import load_scenario
 from sim_server.sim import Go2Sim
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def _tick_records(
+    msg: wire.State, payload: bytes, seq: int, cmd_payload: bytes, jc, lat_us: float, cpu_us: float,  # noqa: ANN001
+    faults: list[dict], footholds: bytes | None, records: dict,
+) -> list[tuple[str, object]]:
+    """The reference layout of one tick's records, built from the values in process: /fault
+    decisions, new footholds, the state and the command (decoded values and raw wire bytes), the
+    tick's timing, then the controller's own records (the costly ones as functions)."""
+    out: list[tuple[str, object]] = [("/fault", rec) for rec in faults]
+    if footholds is not None:
+        out.append(("/footholds", {"raw": footholds.decode()}))
+    out.append(("/lowstate", lowstate_record(msg, payload)))
+    out.append(("/lowcmd", {
+        "seq": seq, "ack": msg.seq, "raw": base64.b64encode(cmd_payload).decode(),
+        "p_des": log_array(jc.p_des), "v_des": log_array(jc.v_des), "kp": log_array(jc.kp),
+        "kd": log_array(jc.kd), "t_ff": log_array(jc.t_ff),
+    }))
+    out.append(("/timing", {"recv_to_send_us": lat_us, "cpu_us": cpu_us, "state_seq": msg.seq}))
+    out.extend(records.items())
+    return out
 
 
 def _built(records: list) -> list[tuple[str, bytes]]:
