@@ -79,6 +79,11 @@ class _ArrivalClockLink(ControllerLink):
         return out
 
 
+def _split_p50(split_s: list[tuple[float, float, float]]) -> dict[str, float | None]:
+    a = np.asarray(split_s, dtype=float).reshape(-1, 3) * 1e6
+    return {k: (float(np.median(a[:, i])) if len(a) else None) for i, k in enumerate(("receive", "step", "send"))}
+
+
 #: The certified networks shipped with the package (one per pair: lfrh.npz, rflh.npz).
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parent / "models"
 
@@ -121,6 +126,7 @@ def run_controller(opts: ControllerOptions) -> dict:
     ticks = 0
     latencies_us: list[float] = []
     cpu_us: list[float] = []  # the main thread's CPU time over the same span [µs]
+    split_us: list[tuple[float, float, float]] = []  # that span in three: receive, step, send [s]
     overruns = 0
     last_state_wall: float | None = None
     last_footholds: bytes | None = None
@@ -187,7 +193,9 @@ def run_controller(opts: ControllerOptions) -> dict:
                     ctrl.request_four_leg(d.why)
                 elif d.rule == "damp":
                     ctrl.request_damp(d.why)
+            c_step = time.thread_time()
             jc = ctrl.step_command(msg, footholds)
+            c_stepped = time.thread_time()
             if ctrl.mem.mode == Mode.DAMP and mode_before != Mode.DAMP and ctrl.mem.mode_log:
                 d = rules.fall(ctrl.t, ctrl.mem.mode_log[-1][2], mode_before.value)
                 if d is not None:
@@ -203,6 +211,7 @@ def run_controller(opts: ControllerOptions) -> dict:
             tick_cpu_us = (c_sent - c_recv) * 1e6
             latencies_us.append(lat_us)
             cpu_us.append(tick_cpu_us)
+            split_us.append((c_step - c_recv, c_stepped - c_step, c_sent - c_stepped))
             if lat_us > 2000.0:
                 overruns += 1
             ticks += 1
@@ -248,6 +257,10 @@ def run_controller(opts: ControllerOptions) -> dict:
         # latency, the loop waited (another thread or process had the core, or the GIL).
         "tick_cpu_us_p50": float(np.percentile(cpu, 50)),
         "tick_cpu_us_p99": float(np.percentile(cpu, 99)),
+        # The same span in its three parts (median of each, so they need not add up): decoding
+        # and accepting the state (and any waiting behind it), the controller's step, building,
+        # encoding and sending the command.
+        "tick_cpu_split_us_p50": _split_p50(split_us),
         "tick_overruns": overruns,
         "frames_dropped": dict(rx.counts),
         "states_accepted": rx.accepted,

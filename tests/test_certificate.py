@@ -16,9 +16,7 @@ from go2.constants import CONTROL_DT, SAFETY_BOX
 from trainer.certificate import (
     CertificateError,
     Conditioning,
-    ellipsoid_bounds,
     equilibrated_min_eig,
-    ibp_bounds,
     loop_transform,
     lyapunov_conditioning,
     operator_form,
@@ -118,27 +116,17 @@ def test_sector_alpha_limits() -> None:
                                rtol=1e-12)
 
 
-def test_bounds_contain_samples() -> None:
+def test_ellipsoid_samples_lie_inside_and_half_on_the_surface() -> None:
     rng = np.random.default_rng(2)
-    W = _net(rng)
-    x_box = rng.uniform(0.5, 2.0, size=12)
-    v1b, v2b = ibp_bounds(W[0], W[1], x_box)
-    x = rng.uniform(-1, 1, size=(5000, 12)) * x_box
-    v1 = x @ W[0].T
-    v2 = np.tanh(v1) @ W[1].T
-    assert np.all(np.abs(v1) <= v1b) and np.all(np.abs(v2) <= v2b)
     A = rng.normal(size=(12, 12))
     Q1 = A @ A.T / 12 + 0.1 * np.eye(12)
-    e1, e2 = ellipsoid_bounds(W[0], W[1], Q1)
     xs = sample_ellipsoid(Q1, 5000, rng)
-    assert np.all(np.einsum("ij,jk,ik->i", xs, np.linalg.inv(Q1), xs) <= 1 + 1e-9)
-    v1 = xs @ W[0].T
-    assert np.all(np.abs(v1) <= e1 * (1 + 1e-9))
-    assert np.all(np.abs(np.tanh(v1) @ W[1].T) <= e2 * (1 + 1e-9))
-    # exactness of the first layer: the boundary sample along Q1 W1_iᵀ attains the bound
-    i = 3
-    xi = Q1 @ W[0][i] / e1[i]
-    assert abs(W[0][i] @ xi - e1[i]) < 1e-12
+    r = np.einsum("ij,jk,ik->i", xs, np.linalg.inv(Q1), xs)
+    assert np.all(r <= 1 + 1e-9)
+    np.testing.assert_allclose(r[:2500], 1.0, rtol=1e-9)
+    # the support function along any direction w: max wᵀx = sqrt(wᵀ Q1 w), approached by the samples
+    w = rng.normal(size=12)
+    assert np.max(xs @ w) <= np.sqrt(w @ Q1 @ w) * (1 + 1e-9)
 
 
 def test_zoh_scalar_closed_form() -> None:

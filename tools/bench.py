@@ -215,6 +215,8 @@ def bench_stack(cfg: BenchConfig, policies: list[str], tmp: Path) -> dict[str, A
             "received to command sent in the controller, every tick",
             "fell": rep["fell"],
             "exit_code": r["rc"],
+            # Where the controller thread's state-to-command CPU went in the live run (medians, µs).
+            "tick_cpu_split_us_p50": r["ctl"].get("tick_cpu_split_us_p50"),
         }
     if policies:
         out["tick_latency_us_p50"] = out[f"tick_latency_us_p50_{policies[-1]}"]

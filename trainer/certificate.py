@@ -7,7 +7,6 @@ the acceptance rule and the search) is ``trainer.roa``; this module holds what i
 * the operator form [v; u] = N [x; w], w = tanh(v), v = [v1; v2] (``operator_form``), the local
   sector of tanh on |v_i| <= v̄_i, [α_i, 1] with α_i = tanh(v̄_i)/v̄_i (``sector_alpha``), and the
   loop transformation to [-1, 1] (``loop_transform``, ``stack_operator``: Ñ, the rows of L = ÑQ);
-* interval and ellipsoid bounds of the pre-activations (``ibp_bounds``, ``ellipsoid_bounds``);
 * the numerics: ``Conditioning``, a congruence C = blkdiag(T, D, T, D) (x̃ = T x, network channels
   v̂ = D v) that maps a certificate to a certificate (P = Tᵀ P̃ T, q2 = q̂ / d², log det Q1 =
   log det Q̃1 − 2 log|det T|). At 500 Hz the closed loop has modes from about −3 /s to −335 /s,
@@ -123,26 +122,6 @@ def sector_alpha(v_bar: np.ndarray) -> np.ndarray:
     small = v < 1e-4
     safe = np.where(small, 1.0, v)
     return np.where(small, 1.0 - v**2 / 3.0 + 2.0 * v**4 / 15.0, np.tanh(safe) / safe)
-
-
-def ibp_bounds(W1: np.ndarray, W2: np.ndarray, x_box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Interval bounds (v̄1, v̄2) of |v1| = |W1 x| and |v2| = |W2 tanh(v1)| over |x| <= x_box."""
-    W1 = np.asarray(W1, dtype=np.float64)
-    W2 = np.asarray(W2, dtype=np.float64)
-    x_box = np.asarray(x_box, dtype=np.float64)
-    if x_box.shape != (W1.shape[1],):
-        raise CertificateError(f"x_box: shape {x_box.shape}, expected ({W1.shape[1]},)")
-    v1 = np.abs(W1) @ x_box
-    return v1, np.abs(W2) @ np.tanh(v1)
-
-
-def ellipsoid_bounds(W1: np.ndarray, W2: np.ndarray, Q1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact first-layer bounds over E = {x: xᵀQ1⁻¹x <= 1}: v̄1_i = sqrt(W1_i Q1 W1_iᵀ);
-    second layer through the first layer's tanh range: v̄2 = |W2| tanh(v̄1)."""
-    W1 = np.asarray(W1, dtype=np.float64)
-    W2 = np.asarray(W2, dtype=np.float64)
-    v1 = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", W1, Q1, W1), 0.0))
-    return v1, np.abs(W2) @ np.tanh(v1)
 
 
 def loop_transform(opf: OperatorForm, alpha: np.ndarray) -> LoopTransformed:
