@@ -93,6 +93,8 @@ def test_markdown_table_is_headed_by_command_commit_and_date() -> None:
         "step_cpu_us_p50": 250.0,
         "step_cpu_us_p99": 600.0,
         "host_yardstick_s": 0.05,
+        "tick_latency_us_p50": 700.0,
+        "_stack_lockstep_nn": {"how": "lockstep nn run"},
         "_step_cpu": {"how": "replay | in process", "target": "p50 <= 300, p99 <= 700",
                       "groups": {"vbl_four_leg": {"p50": 250.0, "p99": 600.0, "max": 900.0, "ticks": 10}}},
     }
@@ -102,3 +104,4 @@ def test_markdown_table_is_headed_by_command_commit_and_date() -> None:
     assert time.strftime("%Y-%m-%d", time.gmtime()) in head
     assert "| `step_cpu_us_p50` | 250 | p50 <= 300, p99 <= 700 | replay / in process |" in md
     assert "| vbl_four_leg | 10 | 250 | 600 | 900 |" in md
+    assert "| `tick_latency_us_p50` | 700 |  | lockstep nn run |" in md  # the headline: the last policy's run

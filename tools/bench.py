@@ -632,7 +632,12 @@ def _how_of(res: dict[str, Any], key: str) -> dict[str, Any]:
     if name is None:
         for pre in ("stack_lockstep_", "tick_latency_"):
             if key.startswith(pre):
-                name = f"_stack_lockstep_{key.rsplit('_', 1)[-1]}"
+                pol = key.rsplit("_", 1)[-1]
+                if pol in ("p50", "p99"):  # the headline latency: that of the last policy run
+                    runs = [k for k in res if k.startswith("_stack_lockstep_")]
+                    name = runs[-1] if runs else None
+                else:
+                    name = f"_stack_lockstep_{pol}"
         for t in ("zenoh", "can"):
             if key.startswith(f"{t}_rtt"):
                 name = f"_{t}_rtt"
