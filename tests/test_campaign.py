@@ -414,3 +414,27 @@ def test_compose_ray_services_use_real_ray_start_options() -> None:
             assert re.search(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", help_text), f"{name}: {flag}"
     assert services["ray-worker"]["command"][3].endswith(":6379")
     assert services["campaign"]["command"][:4] == ["ultraslow", "sweep-gait", "--engine", "ray"]
+
+
+@pytest.mark.parametrize(
+    ("returncodes", "fell", "status"),
+    [((0, 0), True, "ok"), ((0, 0), False, "ok"), ((0, 2), False, "error"), ((-9, 0), False, "killed")],
+)
+def test_a_run_that_ended_with_a_fall_is_a_finished_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, returncodes: tuple[int, int], fell: bool, status: str
+) -> None:
+    """``run`` exits 1 when the robot fell, but both processes ran to the end: for a campaign that
+    is a result (a push trial the policy did not survive), never a failed run that stops a search."""
+    import tools.run as R
+
+    def fake_launch(opts: Any, *a: Any, **k: Any) -> tuple[dict, int]:
+        procs = {n: {"pid": 1, "returncode": rc, "exit": f"exit {rc}"} for n, rc in zip(("sim", "controller"),
+                                                                                      returncodes, strict=True)}
+        rep = {"fell": fell, "processes": procs}
+        return rep, R.exit_code(rep)
+
+    monkeypatch.setattr(R, "launch", fake_launch)
+    monkeypatch.setattr(C, "_facts", lambda spec, run_dir: {})
+    rec = C.execute(make_spec("t", "balance", [], "stand", duration_s=0.1), tmp_path / "r")
+    assert rec["status"] == status, rec
+    assert rec["rc"] == (0 if status == "ok" and not fell else 1)

@@ -194,9 +194,12 @@ def execute(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
     rec["rc"] = rc
     rec["report"] = report
     procs = report.get("processes", {})
+    # A run whose processes both ran to the end is a finished run, whatever became of the robot
+    # (a fall is the trial's result, said by its report; ``run`` exits 1 for it all the same).
+    failed = [p for p in procs.values() if p.get("returncode") != 0]
     if rc == 130:
         rec.update(status="interrupted", reason="interrupted")
-    elif rc != 0:
+    elif failed or not procs:
         killed = any(p.get("returncode") in KILL_SIGNALS for p in procs.values())
         why = ", ".join(f"{k} {v.get('exit')}" for k, v in procs.items()) or f"exit code {rc}"
         rec.update(status="killed" if killed else "error", reason=f"run failed: {why}")
