@@ -60,6 +60,9 @@ def _check_zeroed_network(out: Path, rep: dict, reasons: tuple[str, ...] = ("V g
     phases = rep["two_leg_phases"]
     assert phases >= 1 and len(teacher) == phases  # the teacher took over in every two-leg phase
     assert all(any(r in m["why"] for r in reasons) for m in teacher), teacher
+    # the report lists the same hand-overs (the push sweep reads them from there)
+    assert [(h["t"], h["pair"], h["why"]) for h in rep["selector_handoffs"]] == [
+        (round(m["t"], 4), m["pair"], m["why"]) for m in teacher]
     assert rep["network_phases"] == 0  # no phase ran to its end under the zeroed network
     t, src, pairs = _sources(out)
     for m in teacher:  # the network acted a while first (the watch is not a blanket refusal), then never again
@@ -108,7 +111,7 @@ def test_a_balancing_network_under_the_constructed_certificate_is_not_handed_ove
     out = tmp_path / "run"
     rep = _run(out, 62.0, models)
     assert not rep["fell"] and rep["two_leg_phases"] == 2
-    assert [m for m in _selector(out) if m["event"] == "teacher"] == []
+    assert [m for m in _selector(out) if m["event"] == "teacher"] == [] and rep["selector_handoffs"] == []
     assert rep["network_phases"] == 2 and rep["network_tick_share_two_leg"] > 0.95
 
 

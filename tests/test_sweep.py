@@ -173,6 +173,28 @@ def test_push_verdict_rules() -> None:
     assert not v["survived"] and not v["push_in_hold"]
 
 
+def test_push_verdict_network_rule_counts_a_hand_over_as_the_teachers_survival() -> None:
+    ok = {"fell": False, "two_leg_hold_s": {"rflh": 8.7}}
+    handed = dict(ok, selector_handoffs=[
+        {"t": 9.014, "pair": "rflh", "event": "teacher", "why": "error outside the certified region"},
+        {"t": 9.5, "pair": "lfrh", "event": "teacher", "why": "another pair's phase"},
+        {"t": 20.0, "pair": "rflh", "event": "teacher", "why": "after the hold"},
+    ])
+    robot = PushSweepConfig(out_dir=Path("/nonexistent"), policy="nn")
+    net = PushSweepConfig(out_dir=Path("/nonexistent"), policy="nn", rule="network")
+    v = push_verdict(robot, "lateral", 20.0, handed, _phase(), "d")
+    assert v["survived"] and v["robot_survived"] and not v["network_held"]
+    assert [h["t"] for h in v["handoffs"]] == [9.014]  # this pair's, inside the hold
+    v = push_verdict(net, "lateral", 20.0, handed, _phase(), "d")
+    assert not v["survived"] and v["robot_survived"]
+    v = push_verdict(net, "lateral", 20.0, ok, _phase(), "d")
+    assert v["survived"] and v["network_held"]
+    with pytest.raises(SweepError, match="--survive network: needs --policy nn"):
+        PushSweepConfig(out_dir=Path("/nonexistent"), rule="network")
+    with pytest.raises(SweepError, match="allowed: robot, network"):
+        PushSweepConfig(out_dir=Path("/nonexistent"), policy="nn", rule="teacher")
+
+
 def test_sweep_push_with_a_fake_trial_writes_sweep_json(tmp_path: Path) -> None:
     cfg = PushSweepConfig(out_dir=tmp_path, max_force_n=100.0, tol_n=1.0)
     limits = {"lateral": 19.0, "forward": 28.0}

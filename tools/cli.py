@@ -1130,6 +1130,11 @@ def sweep_push(
         float, typer.Option("--settle", help="Four-leg settle before the shift (gait.settle_s) [s].")
     ] = 2.0,
     hold: Annotated[float, typer.Option("--hold", help="Two-leg hold (gait.hold_s) [s].")] = 6.0,
+    survive: Annotated[
+        str, typer.Option("--survive", help="What a survived trial is: robot (not fell, the hold completed) or "
+                          "network (that, with no hand-over from the network to the teacher in the hold: the "
+                          "network's own figure; --policy nn only). Choices: robot, network.")
+    ] = "robot",
     set_: SetOpt = None,
     out: Annotated[
         Path | None,
@@ -1160,6 +1165,7 @@ def sweep_push(
         cfg = PushSweepConfig(
             policy=policy, directions=dirs, pair=pair, push_duration_s=push_duration, push_at_s=push_at,
             max_force_n=max_force, tol_n=tol, settle_s=settle, hold_s=hold, sets=tuple(set_ or ()), out_dir=out_dir,
+            rule=survive,
         )
         from tools.sweep import push_scenario
 
@@ -1181,7 +1187,9 @@ def sweep_push(
             verdict = "survived" if t["survived"] else "failed"
             prog.console.print(
                 f"{t['direction']:8s} {t['force_n']:7.2f} N: fell {t['fell']}, two-leg hold {t['hold_s']:.2f} s, "
-                f"hold completed {t['hold_completed']} -> {verdict}{' (reused)' if t.get('reused') else ''}  "
+                f"hold completed {t['hold_completed']}"
+                + (f", hand-overs {len(t['handoffs'])}" if policy == "nn" else "")
+                + f" -> {verdict}{' (reused)' if t.get('reused') else ''}  "
                 f"({t['run_dir']})",
                 soft_wrap=True, markup=False, highlight=False,
             )

@@ -282,6 +282,7 @@ def network_metrics(logs: dict[str, list], modes: Any, tr: dict[str, np.ndarray]
     when none has: no certified region); ``network_ticks_in_region_by_pair`` the same per pair;
     ``network_ticks_in_region_share_truth`` the same with the error on ground truth
     (:func:`tools.metrics.truth_errors`), where the estimate's error would hide a tick outside.
+    ``selector_handoffs``: the selector's events other than "loaded" ``[{t, pair, event, why}]``.
     ``com_error_to_step_target_{mean,max}_m``: ground truth (truth.mcap) at the last tick of each
     two-leg phase against the step's CoM target (the gait's /gait/step ``com_target``; on the balance
     schedule the set-point of the phase's first tick: the support-line point the plan chose, on the
@@ -330,6 +331,11 @@ def network_metrics(logs: dict[str, list], modes: Any, tr: dict[str, np.ndarray]
     out["network_ticks_in_region_share"] = n_in / n_all if n_all else None
     out["network_ticks_in_region_share_truth"] = n_in_true / n_all if n_all else None
     out["network_ticks_in_region_by_pair"] = by_pair
+    # Every hand-over from a network to the teacher (or back), as the selector logged it.
+    out["selector_handoffs"] = [
+        {"t": round(float(t), 4), "pair": m.get("pair"), "event": m.get("event"), "why": m.get("why")}
+        for t, m in logs["/selector"] if m.get("event") != "loaded"
+    ]
     steps = [m for _, m in logs["/gait/step"]]
     targets: list[np.ndarray | None] = []
     for _, a, b in phases:

@@ -130,10 +130,18 @@ class PushSweepConfig:
     hold_s: float = 6.0
     sets: tuple[str, ...] = ()  #: further scenario overrides (dotted.key=value)
     out_dir: Path = field(default_factory=lambda: Path("runs") / f"sweep-push-{time.strftime('%Y%m%d-%H%M%S')}")
+    #: what survived means: "robot" (not fell, hold completed) or "network" (that, and the network
+    #: held the pushed hold to its end: no hand-over to the teacher; --policy nn only)
+    rule: str = "robot"
 
     def __post_init__(self) -> None:
         from controller.core import POLICIES
         from go2.constants import PAIRS
+
+        if self.rule not in ("robot", "network"):
+            raise SweepError(f"--survive: {self.rule!r} is not allowed; allowed: robot, network")
+        if self.rule == "network" and self.policy != "nn":
+            raise SweepError(f"--survive network: needs --policy nn (got {self.policy!r})")
 
         if self.policy not in POLICIES or self.policy == "stand":
             allowed = ", ".join(p for p in POLICIES if p != "stand")
@@ -299,6 +307,12 @@ def push_verdict(
     )
     t_push = timing["push_t_s"]
     hs, he = phase.get("hold_start_s"), phase.get("hold_end_s")
+    # The selector's hand-overs in the pushed hold: with the networks, a trial survived with a
+    # hand-over is the teacher's survival, not the network's.
+    t0, t1 = timing["hold_start_s"], timing["hold_end_s"]
+    handoffs = [h for h in report.get("selector_handoffs") or [] if h.get("pair") == cfg.pair
+                and t0 - 1e-9 <= float(h.get("t", -1.0)) <= t1 + 1e-9]
+    survived = (not fell) and bool(hold_completed)
     # The push lands inside the logged hold (a push after an early end is still "in" the plan).
     push_in_hold = hs is not None and hs <= t_push and t_push + cfg.push_duration_s <= hs + cfg.hold_s
     return {
@@ -313,7 +327,10 @@ def push_verdict(
         "hold_phase_s": hold_phase_s,
         "hold_next": phase.get("hold_next"),
         "hold_completed": bool(hold_completed),
-        "survived": (not fell) and bool(hold_completed),
+        "survived": survived if cfg.rule == "robot" else survived and not handoffs,
+        "robot_survived": survived,
+        "handoffs": handoffs,
+        "network_held": cfg.policy == "nn" and not handoffs,
         "push_in_hold": bool(push_in_hold),
         "logged_hold_start_s": hs,
         "logged_hold_end_s": he,
@@ -360,7 +377,9 @@ def sweep_push(
         "hold_s": cfg.hold_s,
         "sets": list(cfg.sets),
         "survive_rule": f"not fell and two-leg hold of {cfg.pair} >= {HOLD_FRACTION:g} * hold_s, ending in the "
-        "planned lowering",
+        "planned lowering" + (", with no hand-over from the network to the teacher in the hold"
+                              if cfg.rule == "network" else ""),
+        "rule": cfg.rule,
         "timing": push_timing(cfg),
         "out_dir": str(out),
         "complete": False,
@@ -440,13 +459,14 @@ def format_push_result(res: Mapping[str, Any]) -> str:
             "",
             f"{d}:",
             "",
-            "| force [N] | fell | two-leg hold [s] | hold phase [s] | survived | run dir |",
-            "|---|---|---|---|---|---|",
+            "| force [N] | fell | two-leg hold [s] | hold phase [s] | hand-overs to the teacher | survived | run dir |",
+            "|---|---|---|---|---|---|---|",
         ]
         for t in r["trials"]:
+            hand = "; ".join(f"t = {h['t']:g} s: {h.get('why', '')}" for h in t.get("handoffs") or []) or "none"
             lines.append(
                 f"| {_f(float(t['force_n']))} | {_f(t['fell'])} | {_f(t['hold_s'])} | {_f(t.get('hold_phase_s'))} | "
-                f"{_f(t['survived'])} | {t.get('run_dir', '-')} |"
+                f"{hand.replace('|', '/')} | {_f(t['survived'])} | {t.get('run_dir', '-')} |"
             )
         if r.get("push_in_hold_all") is False:
             lines.append("warning: in some trials the push did not land inside the logged hold (see sweep.json)")
