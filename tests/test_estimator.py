@@ -545,14 +545,18 @@ def test_standing_robot_in_mujoco():
 
 
 def test_filterpy_imported_without_scipy_stats_and_likelihood_still_works():
-    """The controller's import path loads filterpy's KalmanFilter but not scipy.stats (44 MB); the
-    class is filterpy's own, and a log-likelihood, if read, equals plain filterpy's."""
+    """The controller's import path loads neither filterpy (its filter is compiled, estimator.kf)
+    nor scipy.stats (44 MB); the filterpy reference (estimator.kf_filterpy) loads filterpy's
+    KalmanFilter without scipy.stats, the class is filterpy's own, and a log-likelihood, if read,
+    equals plain filterpy's."""
     import subprocess
     import sys
 
     code = (
         "import sys, numpy as np\n"
-        "import controller.core, estimator.kf as k\n"
+        "import controller.core\n"
+        "assert not any(m.startswith('filterpy') for m in sys.modules), 'filterpy loaded'\n"
+        "import estimator.kf_filterpy as k\n"
         "assert 'scipy.stats' not in sys.modules and 'scipy.ndimage' not in sys.modules, 'scipy.stats loaded'\n"
         "f = k.KalmanFilter(dim_x=2, dim_z=1); f.H = np.array([[1.0, 0.0]]); f.update(np.array([1.0]))\n"
         "ll = f.log_likelihood\n"
@@ -570,7 +574,7 @@ def test_filterpy_imported_without_scipy_stats_and_likelihood_still_works():
 def test_prepared_next_update_is_the_plain_update_bit_for_bit():
     # prepare_next does the measurement-free half of the next update ahead; every estimate and
     # the filter's x and P stay bit-identical to updates without it, through contact changes
-    # (where the prepared step is ignored), an off-nominal period, and a state set in between.
+    # (where the prepared step is not used), an off-nominal period, and a state set in between.
     truth = synthetic_run(1.2, seed=14, force=_stepping_force)
     plain = LegKalmanEstimator(EstimatorConfig(), DT, kinematics=IdentityKinematics())
     fast = LegKalmanEstimator(EstimatorConfig(), DT, kinematics=IdentityKinematics())
@@ -585,10 +589,10 @@ def test_prepared_next_update_is_the_plain_update_bit_for_bit():
             s = plain.state
             plain.state = s
             fast.state = s  # setting the state drops a prepared step
-        prep = fast._prepared
+        prep_mask = fast._prep_mask
         e_p, e_f = plain.update(**m), fast.update(**m)
-        if prep is not None:
-            if prep.mask == fast._contact_mask and k != 300:
+        if prep_mask >= 0:
+            if prep_mask == fast._contact_mask and k != 300:
                 used += 1
             else:
                 ignored += 1  # a contact change or the longer step
