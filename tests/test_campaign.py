@@ -174,7 +174,7 @@ def test_a_failed_run_is_recorded_with_its_reason(tmp_path: Path) -> None:
 def test_local_engine_retries_a_killed_run_and_counts_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     calls: dict[str, int] = {}
 
-    def fake_execute(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
+    def fake_execute(spec: RunSpec, run_dir: Path, stop: threading.Event | None = None) -> dict[str, Any]:
         calls[spec.label] = calls.get(spec.label, 0) + 1
         killed = spec.label == "always" or (spec.label == "once" and calls[spec.label] == 1)
         st_ = "killed" if killed else "ok"
@@ -191,6 +191,45 @@ def test_local_engine_retries_a_killed_run_and_counts_it(tmp_path: Path, monkeyp
     assert recs["always"]["status"] == "error" and "killed 3 times" in recs["always"]["reason"]
     s = c.summary()
     assert (s["ran"], s["retried"], s["passed"], s["failed"]) == (3, 2, 2, 1)
+
+
+def test_ctrl_c_stops_the_pool_and_keeps_only_finished_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C while run_all waits: the run going is told to stop and records nothing, the queued one
+    never starts, CampaignInterrupted counts what finished; started again, only the others run."""
+    started: list[str] = []
+    ctrl_c = [True]
+
+    def fake_execute(spec: RunSpec, run_dir: Path, stop: threading.Event | None = None) -> dict[str, Any]:
+        started.append(spec.label)
+        if spec.label == "s2" and ctrl_c.pop():  # the run going when Ctrl-C comes: it stops when told
+            while len(c.pending) < len(specs):  # Ctrl-C while run_all waits (every run submitted)
+                time.sleep(0.01)
+            signal.pthread_kill(threading.main_thread().ident or 0, signal.SIGINT)
+            assert stop is not None and stop.wait(30)
+            return {"status": "interrupted", "reason": "interrupted", "rc": 130, "report": {}}
+        return {"status": "ok", "rc": 0, "report": {"fell": False}, "run_s": 0.1}
+
+    monkeypatch.setattr(C, "execute", fake_execute)
+    specs = [_spec(f"s{i}", (f"seed={i}",)) for i in range(4)]
+    eng = LocalEngine(jobs=1)
+    try:
+        c = Campaign(tmp_path, eng)
+        with pytest.raises(C.CampaignInterrupted) as e:
+            c.run_all(specs)
+    finally:
+        eng.close()
+    assert started == ["s0", "s1", "s2"]
+    assert (e.value.summary["runs"], e.value.summary["interrupted"]) == (2, 2)
+    assert [(c.run_dir(s) / "result.json").is_file() for s in specs] == [True, True, False, False]
+    started.clear()
+    eng = LocalEngine(jobs=1)
+    try:
+        c2 = Campaign(tmp_path, eng)
+        c2.run_all(specs)
+    finally:
+        eng.close()
+    s = c2.summary()
+    assert started == ["s2", "s3"] and (s["runs"], s["reused"], s["ran"], s["interrupted"]) == (4, 2, 2, 0)
 
 
 # ---- the map -----------------------------------------------------------------------------
@@ -366,8 +405,6 @@ def test_killing_a_ray_worker_mid_campaign_retries_its_run(tmp_path: Path) -> No
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-@pytest.mark.xfail(strict=True, reason="known bug: a run cut short by Ctrl-C in a local-pool worker thread exits 0 "
-                   "and is kept as finished, so the restart reuses it instead of running it again")
 def test_interrupting_a_sweep_and_starting_it_again_reruns_only_unfinished_runs(tmp_path: Path) -> None:
     out = tmp_path / "gait"
     args = [sys.executable, "-m", "tools.cli", "sweep-gait", "--policies", "stand", "--duration", "1",
@@ -382,11 +419,15 @@ def test_interrupting_a_sweep_and_starting_it_again_reruns_only_unfinished_runs(
     assert p.returncode == 130, err
     finished = {f.parent.name for f in out.glob("runs/*/result.json")}
     assert 2 <= len(finished) < 4
+    assert f"sweep-gait: interrupted: {len(finished)} runs finished" in err, err
     mtimes = {n: (out / "runs" / n / "result.json").stat().st_mtime for n in finished}
     res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=240)
-    assert res.returncode == 0, res.stderr
+    # every run ran to its end (exit 1 only says that the stand policy misses the course's targets)
+    assert res.returncode in (0, 1), res.stderr
+    rows = json.loads((out / "sweep.json").read_text())["rows"]
+    assert len(rows) == 4 and all(r["rc"] == 0 for r in rows), res.stderr
     s = json.loads((out / "campaign.json").read_text())["summary"]
-    assert (s["runs"], s["reused"], s["ran"]) == (4, len(finished), 4 - len(finished))
+    assert (s["runs"], s["reused"], s["ran"], s["failed"]) == (4, len(finished), 4 - len(finished), 0)
     assert f"reused {len(finished)}" in res.stderr
     assert all((out / "runs" / n / "result.json").stat().st_mtime == m for n, m in mtimes.items())
 

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from go2.mcaplog import McapLog, is_cut, read_messages, recover
 from go2.scenario import load_scenario
-from tools.run import EXIT_FAILED, EXIT_OK, Progress, RunOptions, exit_code, launch, outcome
+from tools.run import EXIT_FAILED, EXIT_OK, Progress, RunOptions, exit_code, launch, outcome, stopped_from_outside
 
 REPO = Path(__file__).resolve().parents[1]
 PY = [sys.executable, "-m", "tools.cli"]
@@ -157,6 +157,16 @@ def test_exit_code_is_zero_only_when_the_run_met_what_it_was_asked() -> None:
     assert outcome({"fell": False}, _procs()) == "ok"
     line = outcome({"fell": True, "fell_at_s": 2.5, "fell_reason": "base below 0.15 m"}, _procs())
     assert line == "fell at t = 2.500 s (base below 0.15 m)"
+
+
+def test_a_run_stopped_by_a_signal_from_outside_is_interrupted() -> None:
+    # a terminal's Ctrl-C reaches the processes of a run launched from a worker thread: the simulator
+    # stops early and exits 0, or (still importing) dies of SIGINT
+    assert stopped_from_outside("signal", (0, 0))
+    assert stopped_from_outside(None, (-signal.SIGINT, -signal.SIGINT)) and stopped_from_outside("duration", (0, 130))
+    # ran to its end; the launcher's own SIGTERM to a lingering controller, a lost controller: not interrupted
+    assert not stopped_from_outside("duration", (0, -signal.SIGTERM))
+    assert not stopped_from_outside("controller_lost", (1, 0)) and not stopped_from_outside(None, (-signal.SIGKILL, 0))
 
 
 @pytest.mark.timeout(900)

@@ -17,6 +17,13 @@ Engines (:func:`make_engine`):
   task, in a scratch folder on the worker's host; the folder comes back as a tar archive and is
   unpacked into the campaign's folder.
 
+Ctrl-C stops a campaign: :meth:`Campaign.run_all` (in the thread that got it) tells the engine to
+stop its runs (the local pool's launchers pass it on to their processes, Ray's tasks are
+cancelled), waits until every submitted run has its record and raises :class:`CampaignInterrupted`
+with the counts. A run cut short, whichever way it was stopped (the launcher's children also get a
+terminal's Ctrl-C straight from its process group), is ``interrupted``: it gets no ``result.json``,
+so it is never reused, and runs again when the campaign is started again.
+
 Every run gets its own Zenoh endpoint (a free loopback port on the host that runs it). A run
 whose worker dies (a Ray worker lost, or the simulator/controller killed by SIGKILL) is retried up
 to ``retries`` times; a run that fails otherwise is recorded as failed with its reason, never
@@ -41,10 +48,10 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 #: bump when a run's result would change for the same spec (invalidates reuse)
 SPEC_VERSION = 1
@@ -60,6 +67,20 @@ KILL_SIGNALS = (-signal.SIGKILL,)  #: a process that died of these was killed fr
 
 class CampaignError(ValueError):
     """Bad campaign input (one line: option, value, what is allowed)."""
+
+
+class CampaignInterrupted(KeyboardInterrupt):
+    """The campaign was stopped (Ctrl-C) before all its runs finished; ``summary`` counts them
+    (``runs``: the finished ones, kept; ``interrupted``: the others, run again next time)."""
+
+    def __init__(self, summary: Mapping[str, Any]) -> None:
+        super().__init__(f"{summary.get('runs', 0)} runs finished, {summary.get('interrupted', 0)} interrupted")
+        self.summary = dict(summary)
+
+
+def interrupted_record(reason: str = "interrupted") -> dict[str, Any]:
+    """The record of a run that did not finish (stopped, cancelled, or never started): not kept."""
+    return {"status": "interrupted", "reason": reason, "rc": 130, "report": {}}
 
 
 def host_independent(report: Mapping[str, Any]) -> dict[str, Any]:
@@ -165,14 +186,15 @@ def _facts(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
     return out
 
 
-def execute(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
+def execute(spec: RunSpec, run_dir: Path, stop: threading.Event | None = None) -> dict[str, Any]:
     """Launch one run into ``run_dir`` on this host, on its own Zenoh endpoint; its record.
 
     ``status``: ``ok`` (both processes exited 0), ``killed`` (a process died of SIGKILL: the
-    engine retries), ``interrupted`` (Ctrl-C; not kept) or ``error`` (with ``reason``).
+    engine retries), ``interrupted`` (Ctrl-C, ``stop`` set, or the run's processes stopped by a
+    signal from outside: not kept) or ``error`` (with ``reason``).
     """
     from go2.scenario import scenario_from_dict
-    from tools.run import RunOptions, free_tcp_endpoint, launch
+    from tools.run import EXIT_INTERRUPTED, RunOptions, free_tcp_endpoint, launch
 
     t0 = time.monotonic()
     endpoint = free_tcp_endpoint()
@@ -183,7 +205,7 @@ def execute(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
         report, rc = launch(RunOptions(
             scenario=sc, policy=spec.policy, clock=spec.clock, duration_s=spec.duration_s, out_dir=run_dir,
             endpoint=endpoint, extra_controller_args=tuple(spec.controller_args), plots=spec.plots,
-        ))
+        ), stop=stop)
     except KeyboardInterrupt:
         rec.update(status="interrupted", reason="interrupted", rc=130, report={})
         return rec
@@ -194,7 +216,7 @@ def execute(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
     rec["rc"] = rc
     rec["report"] = report
     procs = report.get("processes", {})
-    if rc == 130:
+    if rc == EXIT_INTERRUPTED:
         rec.update(status="interrupted", reason="interrupted")
     elif rc != 0:
         killed = any(p.get("returncode") in KILL_SIGNALS for p in procs.values())
@@ -244,13 +266,18 @@ class LocalEngine:
         self.jobs, self.retries = jobs, retries
         self.pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="campaign")
         self.start_s = 0.0
+        #: set by :meth:`interrupt`: the runs going stop as on Ctrl-C, the others do not start
+        self.stop = threading.Event()
 
     def submit(self, spec: RunSpec, run_dir: Path) -> Future[dict[str, Any]]:
         def go() -> dict[str, Any]:
             t0 = time.monotonic()
             attempts = []
             while True:
-                rec = execute(spec, run_dir)
+                if self.stop.is_set():  # a queued run, or a retry, after Ctrl-C: not started
+                    rec = interrupted_record("not started: the campaign was interrupted")
+                    break
+                rec = execute(spec, run_dir, self.stop)
                 attempts.append({"status": rec["status"], "reason": rec.get("reason"), "host": rec.get("host")})
                 if rec["status"] != "killed" or len(attempts) > self.retries:
                     break
@@ -263,7 +290,13 @@ class LocalEngine:
 
         return self.pool.submit(go)
 
+    def interrupt(self) -> None:
+        """Stop every run (its launcher sends its processes SIGINT, as Ctrl-C); start no other."""
+        self.stop.set()
+
     def close(self) -> None:
+        """Wait for the runs; any still going (the campaign was left early) is stopped first."""
+        self.stop.set()
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -413,6 +446,7 @@ class RayEngine:
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="campaign-ray")
         self.refs: set[Any] = set()
         self.lock = threading.Lock()
+        self.stop = threading.Event()  #: set by interrupt(): no task is submitted after it
 
     def submit(self, spec: RunSpec, run_dir: Path) -> Future[dict[str, Any]]:
         from ray.exceptions import RayError, RayTaskError, TaskCancelledError
@@ -422,13 +456,15 @@ class RayEngine:
             attempts: list[dict[str, Any]] = []
             while True:
                 submitted_at = time.time()
-                ref = self.remote.remote(spec.to_json())
-                with self.lock:
+                with self.lock:  # a task is either submitted before interrupt() (which cancels it) or not at all
+                    if self.stop.is_set():
+                        return interrupted_record("not started: the campaign was interrupted")
+                    ref = self.remote.remote(spec.to_json())
                     self.refs.add(ref)
                 try:
                     rec = self.ray.get(ref)
                 except TaskCancelledError:
-                    return {"status": "interrupted", "reason": "cancelled", "report": {}}
+                    return interrupted_record("cancelled")
                 except RayTaskError as exc:
                     rec = {"status": "error", "reason": f"task error: {str(exc).strip().splitlines()[-1]}",
                            "report": {}}
@@ -438,6 +474,9 @@ class RayEngine:
                 finally:
                     with self.lock:
                         self.refs.discard(ref)
+                if self.stop.is_set() and rec["status"] != "ok":
+                    # cut short by the interrupt (however the task ended): not a result, not retried
+                    return interrupted_record(f"interrupted ({rec.get('reason')})")
                 attempts.append({"status": rec["status"], "reason": rec.get("reason"), "host": rec.get("host"),
                                  "worker_pid": rec.get("worker_pid")})
                 if rec["status"] != "killed" or len(attempts) > self.retries:
@@ -462,14 +501,19 @@ class RayEngine:
 
         return self.pool.submit(go)
 
-    def close(self) -> None:
+    def interrupt(self) -> None:
+        """Cancel every task in flight (each stops its run as Ctrl-C does); submit no other."""
         with self.lock:
+            self.stop.set()
             refs = list(self.refs)
         for ref in refs:
             try:
                 self.ray.cancel(ref)
             except Exception:  # noqa: BLE001 - best effort while shutting down
                 pass
+
+    def close(self) -> None:
+        self.interrupt()  # anything still in flight when the campaign is left
         self.pool.shutdown(wait=True, cancel_futures=True)
         if self.ray.is_initialized():
             self.ray.shutdown()
@@ -518,6 +562,7 @@ class Campaign:
         self.engine, self.verdict, self.on_done, self.name = engine, verdict, on_done, name
         self.records: dict[str, dict[str, Any]] = {}
         self.order: list[str] = []
+        self.pending: list[Future[dict[str, Any]]] = []  # submitted runs (their records to wait for)
         self.lock = threading.RLock()
         self.t0 = time.monotonic()
 
@@ -556,21 +601,30 @@ class Campaign:
         outer: Future[dict[str, Any]] = Future()
 
         def done(f: Future[dict[str, Any]]) -> None:
-            try:
-                rec = f.result()
-            except BaseException as exc:  # noqa: BLE001 - the engine itself failed: a failed run, with why
-                rec = {"status": "error", "reason": f"engine: {type(exc).__name__}: {exc}", "report": {}}
+            if f.cancelled():  # dropped from the engine's queue when it closed early: never ran
+                rec = interrupted_record("not started: the campaign was interrupted")
+            else:
+                try:
+                    rec = f.result()
+                except BaseException as exc:  # noqa: BLE001 - the engine itself failed: a failed run, with why
+                    rec = {"status": "error", "reason": f"engine: {type(exc).__name__}: {exc}", "report": {}}
             rec = dict(rec, hash=h, label=spec.label, params=dict(spec.params), reused=False,
                        run_dir=str(run_dir), engine=self.engine.name)
             rec["campaign_s"] = time.monotonic() - t0
-            if rec["status"] != "interrupted":
+            if rec["status"] != "interrupted":  # only a finished run is kept (and reused)
                 tmp = run_dir / "result.json.tmp"
                 tmp.write_text(json.dumps(rec, indent=2))
                 tmp.replace(run_dir / "result.json")
-            self._finish(spec, rec, rec["campaign_s"])
+            try:
+                self._finish(spec, rec, rec["campaign_s"])
+            except BaseException as exc:  # a verdict or on_done that failed: said where the record is awaited
+                outer.set_exception(exc)  # (a callback's exception would be dropped, the wait never end)
+                return
             outer.set_result(rec)
 
         inner.add_done_callback(done)
+        with self.lock:
+            self.pending.append(outer)
         return outer
 
     def _finish(self, spec: RunSpec, rec: dict[str, Any], _wall: float) -> None:
@@ -585,9 +639,34 @@ class Campaign:
         if self.on_done and rec.get("status") != "interrupted":
             self.on_done(spec, rec)
 
-    def run_all(self, specs: Iterable[RunSpec]) -> list[dict[str, Any]]:
-        futs = [self.submit(s) for s in specs]
-        return [f.result() for f in futs]
+    def run_all(self, specs: Iterable[RunSpec],
+                on_submit: Callable[[RunSpec], None] | None = None) -> list[dict[str, Any]]:
+        """Every run's record, in order (``on_submit`` is called before each is submitted).
+
+        Ctrl-C here (KeyboardInterrupt in this thread) stops the campaign: :meth:`interrupt`.
+        Runs stopped otherwise come back as ``interrupted`` records."""
+        try:
+            futs = []
+            for s in specs:
+                if on_submit is not None:
+                    on_submit(s)
+                futs.append(self.submit(s))
+            return [f.result() for f in futs]
+        except CampaignInterrupted:
+            raise
+        except KeyboardInterrupt:
+            self.interrupt()
+
+    def interrupt(self) -> NoReturn:
+        """Stop the engine's runs (none is kept as finished), wait until each submitted run has its
+        record, and raise :class:`CampaignInterrupted` with the counts."""
+        stop = getattr(self.engine, "interrupt", None)
+        if stop is not None:
+            stop()
+        with self.lock:
+            pending = list(self.pending)
+        wait(pending)
+        raise CampaignInterrupted(self.summary())
 
     def summary(self) -> dict[str, Any]:
         with self.lock:

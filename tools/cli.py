@@ -1104,6 +1104,18 @@ def _print_campaign(summary: dict[str, Any]) -> None:
         typer.echo(format_summary(summary), err=True)
 
 
+def _interrupted_line(name: str, noun: str, out_dir: Path, summary: dict[str, Any] | None) -> str:
+    """What an interrupted campaign command says: how many runs finished (kept) and how many did not."""
+    kept = out_dir / "runs"
+    if summary is None:  # interrupted again while the runs were stopping: the counts are not known
+        return (f"{name}: interrupted; finished {noun} are kept in {kept} (run it again with the same --out: "
+                f"only the unfinished {noun} run again)")
+    done, left = summary.get("runs", 0), summary.get("interrupted", 0)
+    return (f"{name}: interrupted: {done} {noun} finished ({summary.get('ran', 0)} ran, {summary.get('reused', 0)} "
+            f"reused), kept in {kept}; {left} did not finish (run it again with the same --out: only those run "
+            "again)")
+
+
 @app.command("sweep-push")
 def sweep_push(
     policy: Annotated[
@@ -1193,9 +1205,9 @@ def sweep_push(
         except SweepError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(1) from None
-        except KeyboardInterrupt:
-            typer.echo(f"sweep-push: interrupted; trials so far in {out_dir / 'sweep.json'} (run it again with "
-                       "the same --out to go on)", err=True)
+        except KeyboardInterrupt as exc:
+            eng.close()  # the runs still going stop first
+            typer.echo(_interrupted_line("sweep-push", "trials", out_dir, getattr(exc, "summary", None)), err=True)
             raise typer.Exit(130) from None
         finally:
             eng.close()
@@ -1281,9 +1293,9 @@ def sweep_gait(
 
         try:
             res = do_sweep(cfg, on_start=start, on_done=done, engine=eng)
-        except KeyboardInterrupt:
-            typer.echo(f"sweep-gait: interrupted; runs so far in {out_dir / 'sweep.json'} (run it again with "
-                       "the same --out to go on)", err=True)
+        except KeyboardInterrupt as exc:
+            eng.close()  # the runs still going stop first
+            typer.echo(_interrupted_line("sweep-gait", "runs", out_dir, getattr(exc, "summary", None)), err=True)
             raise typer.Exit(130) from None
         finally:
             eng.close()
@@ -1395,9 +1407,9 @@ def sweep_map(
 
         try:
             res = do_map(cfg, engine=eng, on_done=done)
-        except KeyboardInterrupt:
-            typer.echo(f"sweep-map: interrupted; finished cells are kept in {out_dir / 'runs'} (run it again with "
-                       "the same --out to go on)", err=True)
+        except KeyboardInterrupt as exc:
+            eng.close()  # the runs still going stop first
+            typer.echo(_interrupted_line("sweep-map", "cells", out_dir, getattr(exc, "summary", None)), err=True)
             raise typer.Exit(130) from None
         finally:
             eng.close()
@@ -1478,8 +1490,9 @@ def collect_many(
 
         try:
             res = do_collect(specs, out_dir, engine=eng, on_done=done)
-        except KeyboardInterrupt:
-            typer.echo(f"collect-many: interrupted; finished runs are kept in {out_dir / 'runs'}", err=True)
+        except KeyboardInterrupt as exc:
+            eng.close()  # the runs still going stop first
+            typer.echo(_interrupted_line("collect-many", "runs", out_dir, getattr(exc, "summary", None)), err=True)
             raise typer.Exit(130) from None
         finally:
             eng.close()

@@ -17,7 +17,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -146,10 +146,18 @@ def launch(
     opts: RunOptions,
     echo: Callable[[str], None] | None = None,
     progress: Callable[[Progress], None] | None = None,
+    stop: threading.Event | None = None,
 ) -> tuple[dict, int]:
     """Run both processes to the end; returns (report, exit code: EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED).
 
     progress: called about four times a second with the run's :class:`Progress` (None: not followed).
+    stop: set by another thread to stop the run as Ctrl-C does (a run launched from a worker thread,
+    which never sees KeyboardInterrupt itself).
+
+    The run is interrupted (EXIT_INTERRUPTED) after Ctrl-C here, after ``stop``, and also when its
+    processes were stopped from outside: the simulator stopped on a signal (``stop_reason``
+    ``signal``: in a worker thread the launcher's children get Ctrl-C straight from the terminal and
+    exit 0) or a process died of SIGINT or exited 130. Such a run did not run to its end.
     """
     from tools.report import build_report
 
@@ -200,8 +208,9 @@ def launch(
         ctl_died_first: int | None = None  # the controller's exit code if it ended before the simulator
         # Ctrl-C must reach this loop even when the launcher was started with SIGINT ignored (a
         # background job of a non-interactive shell inherits SIG_IGN); its children handle it too.
-        # Only the main thread may set handlers: a run launched from a worker thread (sweep-gait
-        # --jobs N) leaves Ctrl-C to the main thread, and its children get it from the terminal.
+        # Only the main thread may set handlers: a run launched from a worker thread (a campaign's
+        # pool) leaves Ctrl-C to the main thread, which sets ``stop``; its children get it from the
+        # terminal too.
         in_main = threading.current_thread() is threading.main_thread()
         old_int = signal.signal(signal.SIGINT, signal.default_int_handler) if in_main else None
         try:
@@ -215,6 +224,8 @@ def launch(
                             sim_p.send_signal(signal.SIGUSR1)
                     if echo and ctl_p.returncode != 0:
                         echo(f"run: controller {describe_exit(ctl_p.returncode)} while the simulator runs")
+                if stop is not None and stop.is_set():
+                    raise KeyboardInterrupt
                 if watch is not None and progress is not None and time.monotonic() >= next_progress:
                     next_progress = time.monotonic() + 0.25
                     progress(watch.poll())
@@ -244,6 +255,10 @@ def launch(
                 p.kill()
                 p.wait()
     wall = time.monotonic() - t0
+    # A run launched from a worker thread sees no Ctrl-C itself: the main thread sets ``stop``, and
+    # the processes get the SIGINT straight from the terminal and stop early on their own.
+    interrupted = (interrupted or (stop is not None and stop.is_set())
+                   or stopped_from_outside(_sim_stop_reason(out), (sim_p.returncode, ctl_p.returncode)))
     lost_at = _controller_lost_at(out)
     if echo and lost_at is not None:
         echo(
@@ -264,13 +279,45 @@ def launch(
     }
     (out / "processes.json").write_text(json.dumps(processes, indent=2))
     recovered = _recover_cut_logs(out)
-    report = build_report(out, policy=opts.policy, launcher_wall_s=wall, plots=opts.plots)
+    try:
+        report = build_report(out, policy=opts.policy, launcher_wall_s=wall, plots=opts.plots)
+    except Exception as exc:
+        if not interrupted:
+            raise
+        # stopped before its logs were written (Ctrl-C while the processes started): nothing to report on
+        report = {"report_error": f"{type(exc).__name__}: {exc}".splitlines()[0]}
     report["processes"] = processes
     if recovered:
         report["logs_recovered"] = recovered
     report["outcome"] = outcome(report, processes)
+    if interrupted:
+        report["interrupted"] = True
+        report["outcome"] = "interrupted" + ("" if report["outcome"] == "ok" else "; " + report["outcome"])
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report, exit_code(report, interrupted)
+
+
+#: how a process ends when Ctrl-C reaches it before its own handler does: killed by SIGINT, or exit 130
+_SIGINT_EXITS = (-signal.SIGINT, EXIT_INTERRUPTED)
+
+
+def stopped_from_outside(sim_stop_reason: str | None, returncodes: Iterable[int | None]) -> bool:
+    """True when the run was cut short by a signal the launcher did not send: the simulator stopped
+    on one (SIGINT or SIGTERM: its ``stop_reason`` is ``signal``), or a process died of SIGINT or
+    exited 130 (Ctrl-C before its own handler was set, e.g. while it imported). The launcher's own
+    SIGTERM to a controller lingering after the simulator's end stops nothing that was still to run:
+    the controller's stop reason is not looked at."""
+    if sim_stop_reason == "signal":
+        return True
+    return any(rc in _SIGINT_EXITS for rc in returncodes)
+
+
+def _sim_stop_reason(out: Path) -> str | None:
+    try:
+        v = json.loads((out / "sim_summary.json").read_text()).get("stop_reason")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return v if isinstance(v, str) else None
 
 
 def exit_code(report: dict, interrupted: bool = False) -> int:

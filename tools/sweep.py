@@ -334,7 +334,7 @@ def sweep_push(
     """The push sweep over ``cfg.directions`` (each direction's search in its own thread, trials
     through one campaign on ``engine``, default a local pool of one); writes ``cfg.out_dir/sweep.json``
     after each trial. ``trial`` replaces the campaign (tests)."""
-    from tools.campaign import Campaign, LocalEngine
+    from tools.campaign import Campaign, CampaignInterrupted, LocalEngine
 
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -392,14 +392,26 @@ def sweep_push(
         result["directions"][direction] = res
         save()
 
+    # Ctrl-C (or a trial that did not finish) stops the campaign: its runs stop, none is kept as finished
     try:
         if len(cfg.directions) == 1 or campaign is None:
             for d in cfg.directions:
                 search(d)
         else:
-            with ThreadPoolExecutor(max_workers=len(cfg.directions)) as pool:
+            pool = ThreadPoolExecutor(max_workers=len(cfg.directions))
+            try:
                 for fut in [pool.submit(search, d) for d in cfg.directions]:
                     fut.result()
+            except KeyboardInterrupt:
+                campaign.interrupt()  # before the pool is left (it waits for both searches): their runs stop
+            finally:
+                pool.shutdown(wait=True)
+    except CampaignInterrupted:
+        raise
+    except KeyboardInterrupt:
+        if campaign is None:
+            raise
+        campaign.interrupt()
     finally:
         if own_engine and engine is not None:
             engine.close()
@@ -690,7 +702,7 @@ def sweep_gait(
 ) -> dict[str, Any]:
     """Run the matrix as one campaign on ``engine`` (default: a local pool of ``cfg.jobs``); finished
     runs of an earlier sweep in ``cfg.out_dir`` are reused. Writes sweep.json and table.md there."""
-    from tools.campaign import Campaign, LocalEngine
+    from tools.campaign import Campaign, CampaignInterrupted, LocalEngine
 
     specs = gait_specs(cfg)
     out = Path(cfg.out_dir)
@@ -735,15 +747,11 @@ def sweep_gait(
     own = engine is None
     engine = engine if engine is not None else LocalEngine(jobs=cfg.jobs)
     campaign = Campaign(out, engine, verdict=verdict, on_done=finished, name="sweep-gait")
-    try:
-        futs = []
-        for spec in specs:
-            if on_start:
-                on_start(spec.params["variant"], spec.policy)
-            futs.append(campaign.submit(spec))
-        recs = [f.result() for f in futs]
+    try:  # run_all: Ctrl-C stops the campaign (CampaignInterrupted, with the counts)
+        recs = campaign.run_all(
+            specs, on_submit=(lambda spec: on_start(spec.params["variant"], spec.policy)) if on_start else None)
         if any(r.get("status") == "interrupted" for r in recs):
-            raise KeyboardInterrupt
+            raise CampaignInterrupted(campaign.summary())
     finally:
         if own:
             engine.close()
@@ -924,7 +932,7 @@ def map_cell(cfg: MapConfig, pcfg: PushSweepConfig, rec: Mapping[str, Any]) -> d
 def sweep_map(cfg: MapConfig, engine: Any = None, on_done: Callable[[dict[str, Any]], None] | None = None
               ) -> dict[str, Any]:
     """The grid as one campaign; writes map.json, map.md (table) and map.png under ``cfg.out_dir``."""
-    from tools.campaign import Campaign, LocalEngine
+    from tools.campaign import Campaign, CampaignInterrupted, LocalEngine
 
     cells = map_cells(cfg)
     specs = [map_spec(cfg, *c) for c in cells]  # every cell validated before any run
@@ -946,7 +954,7 @@ def sweep_map(cfg: MapConfig, engine: Any = None, on_done: Callable[[dict[str, A
     try:
         recs = campaign.run_all(specs)
         if any(r.get("status") == "interrupted" for r in recs):
-            raise KeyboardInterrupt
+            raise CampaignInterrupted(campaign.summary())
     finally:
         if own:
             engine.close()
@@ -1121,7 +1129,7 @@ def collect_row(rec: Mapping[str, Any]) -> dict[str, Any]:
 def collect_many(specs: Sequence[Any], out_dir: Path, engine: Any = None,
                  on_done: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """The collect runs as one campaign; writes collect.json under ``out_dir``."""
-    from tools.campaign import Campaign, LocalEngine
+    from tools.campaign import Campaign, CampaignInterrupted, LocalEngine
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -1137,7 +1145,7 @@ def collect_many(specs: Sequence[Any], out_dir: Path, engine: Any = None,
     try:
         recs = campaign.run_all(specs)
         if any(r.get("status") == "interrupted" for r in recs):
-            raise KeyboardInterrupt
+            raise CampaignInterrupted(campaign.summary())
     finally:
         if own:
             engine.close()
