@@ -15,6 +15,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import json  # noqa: E402
 import sys  # noqa: E402
 import typing  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Annotated, Any, NoReturn  # noqa: E402
 
@@ -1116,6 +1117,37 @@ def _interrupted_line(name: str, noun: str, out_dir: Path, summary: dict[str, An
             "again)")
 
 
+def _run_campaign(
+    name: str,
+    engine_args: tuple[str, int, str | None, int],
+    json_: bool,
+    total: int,
+    run: Callable[[Any, Any, Any], dict[str, Any]],
+    out_dir: Path,
+    noun: str = "runs",
+) -> dict[str, Any]:
+    """The block every campaign command shares: the engine (``engine_args``: engine, jobs, address,
+    retries; made before any output, so a bad option fails cleanly), a progress bar of ``total``
+    runs, ``run(engine, progress, task)`` (the sweep itself, in the campaign folder ``out_dir``; its
+    result), the engine closed at the end, and the campaign's summary on stderr.
+
+    Ctrl-C: the runs stop (none is kept as finished), then the command says how many finished and
+    exits 130; started again with the same --out, it runs only the others."""
+    eng = _engine(*engine_args)
+    with _sweep_progress(not json_) as prog:
+        task = prog.add_task(name, total=total)
+        try:
+            try:
+                res = run(eng, prog, task)
+            finally:
+                eng.close()  # waits for the runs still going (stopped, after Ctrl-C)
+        except KeyboardInterrupt as exc:
+            typer.echo(_interrupted_line(name, noun, out_dir, getattr(exc, "summary", None)), err=True)
+            raise typer.Exit(130) from None
+    _print_campaign(res.get("campaign") or {})
+    return res
+
+
 @app.command("sweep-push")
 def sweep_push(
     policy: Annotated[
@@ -1179,9 +1211,8 @@ def sweep_push(
     except SweepError as exc:
         _fail(str(exc))
     per_dir = bisection_trials(max_force, tol)
-    eng = _engine(engine, jobs, address, retries)  # before any output: a bad engine option fails cleanly
-    with _sweep_progress(not json_) as prog:
-        task = prog.add_task("sweep-push", total=per_dir * len(dirs))
+
+    def run(eng: Any, prog: Any, task: Any) -> dict[str, Any]:
         counts: dict[str, int] = {}
 
         def start(d: str, f: float) -> None:
@@ -1205,14 +1236,11 @@ def sweep_push(
         except SweepError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(1) from None
-        except KeyboardInterrupt as exc:
-            eng.close()  # the runs still going stop first
-            typer.echo(_interrupted_line("sweep-push", "trials", out_dir, getattr(exc, "summary", None)), err=True)
-            raise typer.Exit(130) from None
-        finally:
-            eng.close()
         prog.update(task, completed=per_dir * len(dirs), description="sweep-push done")
-    _print_campaign(res.get("campaign") or {})
+        return res
+
+    res = _run_campaign("sweep-push", (engine, jobs, address, retries), json_, per_dir * len(dirs), run,
+                        out_dir, noun="trials")
     if doc is not None:
         from tools.docs import write_doc
 
@@ -1275,10 +1303,8 @@ def sweep_gait(
         n = len(gait_scenarios(cfg))  # every variant is validated before any run
     except SweepError as exc:
         _fail(str(exc))
-    eng = _engine(engine, jobs, address, retries)  # before any output: a bad engine option fails cleanly
-    with _sweep_progress(not json_) as prog:
-        task = prog.add_task("sweep-gait", total=n)
 
+    def run(eng: Any, prog: Any, task: Any) -> dict[str, Any]:
         def start(v: str, p: str) -> None:
             prog.update(task, description=f"{v} / {p}")
 
@@ -1291,16 +1317,11 @@ def sweep_gait(
                 highlight=False,
             )
 
-        try:
-            res = do_sweep(cfg, on_start=start, on_done=done, engine=eng)
-        except KeyboardInterrupt as exc:
-            eng.close()  # the runs still going stop first
-            typer.echo(_interrupted_line("sweep-gait", "runs", out_dir, getattr(exc, "summary", None)), err=True)
-            raise typer.Exit(130) from None
-        finally:
-            eng.close()
+        res = do_sweep(cfg, on_start=start, on_done=done, engine=eng)
         prog.update(task, description="sweep-gait done")
-    _print_campaign(res.get("campaign") or {})
+        return res
+
+    res = _run_campaign("sweep-gait", (engine, jobs, address, retries), json_, n, run, out_dir)
     if doc is not None:
         from tools.docs import write_doc
 
@@ -1395,24 +1416,18 @@ def sweep_map(
         commit += " (with uncommitted changes)" if dirty else ""
     except (OSError, _sp.CalledProcessError):
         commit = "unknown (not a git checkout)"
-    eng = _engine(engine, jobs, address, retries)  # before any output: a bad engine option fails cleanly
-    with _sweep_progress(not json_) as prog:
-        task = prog.add_task("sweep-map", total=len(cells))
 
+    def run(eng: Any, prog: Any, task: Any) -> dict[str, Any]:
         def done(c: dict[str, Any]) -> None:
             prog.advance(task)
             verdict = "pass" if c["passed"] else "FAIL: " + ", ".join(c.get("why", []))
             prog.console.print(f"{cfg.x.key}={c['x']:g} {cfg.y.key}={c['y']:g}: {verdict}  ({c['run_dir']})",
                                soft_wrap=True, markup=False, highlight=False)
 
-        try:
-            res = do_map(cfg, engine=eng, on_done=done)
-        except KeyboardInterrupt as exc:
-            eng.close()  # the runs still going stop first
-            typer.echo(_interrupted_line("sweep-map", "cells", out_dir, getattr(exc, "summary", None)), err=True)
-            raise typer.Exit(130) from None
-        finally:
-            eng.close()
+        return do_map(cfg, engine=eng, on_done=done)
+
+    res = _run_campaign("sweep-map", (engine, jobs, address, retries), json_, len(cells), run, out_dir,
+                        noun="cells")
     date = _time.strftime("%Y-%m-%d %H:%M UTC", _time.gmtime())
     (out_dir / "map.md").write_text(format_map_doc(res, command, commit, date, "map.png"))
     if doc is not None:
@@ -1420,7 +1435,6 @@ def sweep_map(
         png = doc.with_suffix(".png")
         shutil.copyfile(out_dir / "map.png", png)
         doc.write_text(format_map_doc(res, command, commit, date, png.name))
-    _print_campaign(res["campaign"])
     if json_:
         typer.echo(json.dumps(res, indent=2))
     else:
@@ -1478,25 +1492,17 @@ def collect_many(
                  for v in parse_variants(variant)]
     except SweepError as exc:
         _fail(str(exc))
-    eng = _engine(engine, jobs, address, retries)  # before any output: a bad engine option fails cleanly
-    with _sweep_progress(not json_) as prog:
-        task = prog.add_task("collect-many", total=len(specs))
 
+    def run(eng: Any, prog: Any, task: Any) -> dict[str, Any]:
         def done(r: dict[str, Any]) -> None:
             prog.advance(task)
             verdict = "complete" if r["pass"] else "FAIL: " + ", ".join(r["failed"])
             prog.console.print(f"{r['variant']}: {r['samples']} of {r['samples_expected']} samples, {verdict}  "
                                f"({r['log']})", soft_wrap=True, markup=False, highlight=False)
 
-        try:
-            res = do_collect(specs, out_dir, engine=eng, on_done=done)
-        except KeyboardInterrupt as exc:
-            eng.close()  # the runs still going stop first
-            typer.echo(_interrupted_line("collect-many", "runs", out_dir, getattr(exc, "summary", None)), err=True)
-            raise typer.Exit(130) from None
-        finally:
-            eng.close()
-    _print_campaign(res["campaign"])
+        return do_collect(specs, out_dir, engine=eng, on_done=done)
+
+    res = _run_campaign("collect-many", (engine, jobs, address, retries), json_, len(specs), run, out_dir)
     if json_:
         typer.echo(json.dumps(res, indent=2))
     else:

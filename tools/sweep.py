@@ -229,6 +229,26 @@ def hold_phase(run_dir: Path, pair: str) -> dict[str, Any]:
     }
 
 
+def run_campaign(campaign: Any, specs: Sequence[Any], own_engine: bool = False,
+                 on_submit: Callable[[Any], None] | None = None) -> list[dict[str, Any]]:
+    """Every run of ``specs`` through ``campaign``: their records, in order; the campaign's engine
+    is closed at the end when ``own_engine`` (the sweep made it).
+
+    A sweep needs every run: when one did not finish (Ctrl-C, or its processes stopped by a signal)
+    this raises :class:`tools.campaign.CampaignInterrupted`; the finished runs are kept, and the
+    sweep started again runs only the others."""
+    from tools.campaign import CampaignInterrupted
+
+    try:
+        recs = campaign.run_all(specs, on_submit=on_submit)
+        if any(r.get("status") == "interrupted" for r in recs):
+            raise CampaignInterrupted(campaign.summary())
+        return recs
+    finally:
+        if own_engine:
+            campaign.engine.close()
+
+
 def push_spec(cfg: PushSweepConfig, direction: str, force_n: float) -> Any:
     """The campaign run of one trial (a lockstep balance run with one push; its hold phase read back)."""
     from go2.scenario import scenario_to_dict
@@ -702,7 +722,7 @@ def sweep_gait(
 ) -> dict[str, Any]:
     """Run the matrix as one campaign on ``engine`` (default: a local pool of ``cfg.jobs``); finished
     runs of an earlier sweep in ``cfg.out_dir`` are reused. Writes sweep.json and table.md there."""
-    from tools.campaign import Campaign, CampaignInterrupted, LocalEngine
+    from tools.campaign import Campaign, LocalEngine
 
     specs = gait_specs(cfg)
     out = Path(cfg.out_dir)
@@ -744,17 +764,10 @@ def sweep_gait(
         if on_done:
             on_done(row)
 
-    own = engine is None
-    engine = engine if engine is not None else LocalEngine(jobs=cfg.jobs)
-    campaign = Campaign(out, engine, verdict=verdict, on_done=finished, name="sweep-gait")
-    try:  # run_all: Ctrl-C stops the campaign (CampaignInterrupted, with the counts)
-        recs = campaign.run_all(
-            specs, on_submit=(lambda spec: on_start(spec.params["variant"], spec.policy)) if on_start else None)
-        if any(r.get("status") == "interrupted" for r in recs):
-            raise CampaignInterrupted(campaign.summary())
-    finally:
-        if own:
-            engine.close()
+    campaign = Campaign(out, engine if engine is not None else LocalEngine(jobs=cfg.jobs), verdict=verdict,
+                        on_done=finished, name="sweep-gait")
+    run_campaign(campaign, specs, own_engine=engine is None,
+                 on_submit=(lambda spec: on_start(spec.params["variant"], spec.policy)) if on_start else None)
     result["complete"] = True
     save()
     result["table_md"] = format_gait_table([r for r in rows if r is not None])
@@ -932,7 +945,7 @@ def map_cell(cfg: MapConfig, pcfg: PushSweepConfig, rec: Mapping[str, Any]) -> d
 def sweep_map(cfg: MapConfig, engine: Any = None, on_done: Callable[[dict[str, Any]], None] | None = None
               ) -> dict[str, Any]:
     """The grid as one campaign; writes map.json, map.md (table) and map.png under ``cfg.out_dir``."""
-    from tools.campaign import Campaign, CampaignInterrupted, LocalEngine
+    from tools.campaign import Campaign, LocalEngine
 
     cells = map_cells(cfg)
     specs = [map_spec(cfg, *c) for c in cells]  # every cell validated before any run
@@ -948,16 +961,9 @@ def sweep_map(cfg: MapConfig, engine: Any = None, on_done: Callable[[dict[str, A
         if on_done:
             on_done(map_cell(cfg, pcfgs[spec.digest()], rec))
 
-    own = engine is None
-    engine = engine if engine is not None else LocalEngine(jobs=1)
-    campaign = Campaign(out, engine, verdict=verdict, on_done=finished, name="sweep-map")
-    try:
-        recs = campaign.run_all(specs)
-        if any(r.get("status") == "interrupted" for r in recs):
-            raise CampaignInterrupted(campaign.summary())
-    finally:
-        if own:
-            engine.close()
+    campaign = Campaign(out, engine if engine is not None else LocalEngine(jobs=1), verdict=verdict,
+                        on_done=finished, name="sweep-map")
+    recs = run_campaign(campaign, specs, own_engine=engine is None)
     res = {
         "command": "sweep-map",
         "x": {"key": cfg.x.key, "values": list(cfg.x.values)},
@@ -1129,7 +1135,7 @@ def collect_row(rec: Mapping[str, Any]) -> dict[str, Any]:
 def collect_many(specs: Sequence[Any], out_dir: Path, engine: Any = None,
                  on_done: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """The collect runs as one campaign; writes collect.json under ``out_dir``."""
-    from tools.campaign import Campaign, CampaignInterrupted, LocalEngine
+    from tools.campaign import Campaign, LocalEngine
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -1138,17 +1144,9 @@ def collect_many(specs: Sequence[Any], out_dir: Path, engine: Any = None,
         row = collect_row(rec)
         return row["pass"], row["failed"]
 
-    own = engine is None
-    engine = engine if engine is not None else LocalEngine(jobs=1)
-    campaign = Campaign(out, engine, verdict=verdict, name="collect-many",
-                        on_done=(lambda s, r: on_done(collect_row(r))) if on_done else None)
-    try:
-        recs = campaign.run_all(specs)
-        if any(r.get("status") == "interrupted" for r in recs):
-            raise CampaignInterrupted(campaign.summary())
-    finally:
-        if own:
-            engine.close()
+    campaign = Campaign(out, engine if engine is not None else LocalEngine(jobs=1), verdict=verdict,
+                        name="collect-many", on_done=(lambda s, r: on_done(collect_row(r))) if on_done else None)
+    recs = run_campaign(campaign, specs, own_engine=engine is None)
     res = {"command": "collect-many", "rows": [collect_row(r) for r in recs], "campaign": campaign.summary(),
            "out_dir": str(out)}
     (out / "collect.json").write_text(json.dumps(res, indent=2))
