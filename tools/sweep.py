@@ -237,6 +237,26 @@ def hold_phase(run_dir: Path, pair: str) -> dict[str, Any]:
     }
 
 
+def run_campaign(campaign: Any, specs: Sequence[Any], own_engine: bool = False,
+                 on_submit: Callable[[Any], None] | None = None) -> list[dict[str, Any]]:
+    """Every run of ``specs`` through ``campaign``: their records, in order; the campaign's engine
+    is closed at the end when ``own_engine`` (the sweep made it).
+
+    A sweep needs every run: when one did not finish (Ctrl-C, or its processes stopped by a signal)
+    this raises :class:`tools.campaign.CampaignInterrupted`; the finished runs are kept, and the
+    sweep started again runs only the others."""
+    from tools.campaign import CampaignInterrupted
+
+    try:
+        recs = campaign.run_all(specs, on_submit=on_submit)
+        if any(r.get("status") == "interrupted" for r in recs):
+            raise CampaignInterrupted(campaign.summary())
+        return recs
+    finally:
+        if own_engine:
+            campaign.engine.close()
+
+
 def push_spec(cfg: PushSweepConfig, direction: str, force_n: float) -> Any:
     """The campaign run of one trial (a lockstep balance run with one push; its hold phase read back)."""
     from go2.scenario import scenario_to_dict
@@ -351,7 +371,7 @@ def sweep_push(
     """The push sweep over ``cfg.directions`` (each direction's search in its own thread, trials
     through one campaign on ``engine``, default a local pool of one); writes ``cfg.out_dir/sweep.json``
     after each trial. ``trial`` replaces the campaign (tests)."""
-    from tools.campaign import Campaign, LocalEngine
+    from tools.campaign import Campaign, CampaignInterrupted, LocalEngine
 
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -411,14 +431,26 @@ def sweep_push(
         result["directions"][direction] = res
         save()
 
+    # Ctrl-C (or a trial that did not finish) stops the campaign: its runs stop, none is kept as finished
     try:
         if len(cfg.directions) == 1 or campaign is None:
             for d in cfg.directions:
                 search(d)
         else:
-            with ThreadPoolExecutor(max_workers=len(cfg.directions)) as pool:
+            pool = ThreadPoolExecutor(max_workers=len(cfg.directions))
+            try:
                 for fut in [pool.submit(search, d) for d in cfg.directions]:
                     fut.result()
+            except KeyboardInterrupt:
+                campaign.interrupt()  # before the pool is left (it waits for both searches): their runs stop
+            finally:
+                pool.shutdown(wait=True)
+    except CampaignInterrupted:
+        raise
+    except KeyboardInterrupt:
+        if campaign is None:
+            raise
+        campaign.interrupt()
     finally:
         if own_engine and engine is not None:
             engine.close()
@@ -752,21 +784,10 @@ def sweep_gait(
         if on_done:
             on_done(row)
 
-    own = engine is None
-    engine = engine if engine is not None else LocalEngine(jobs=cfg.jobs)
-    campaign = Campaign(out, engine, verdict=verdict, on_done=finished, name="sweep-gait")
-    try:
-        futs = []
-        for spec in specs:
-            if on_start:
-                on_start(spec.params["variant"], spec.policy)
-            futs.append(campaign.submit(spec))
-        recs = [f.result() for f in futs]
-        if any(r.get("status") == "interrupted" for r in recs):
-            raise KeyboardInterrupt
-    finally:
-        if own:
-            engine.close()
+    campaign = Campaign(out, engine if engine is not None else LocalEngine(jobs=cfg.jobs), verdict=verdict,
+                        on_done=finished, name="sweep-gait")
+    run_campaign(campaign, specs, own_engine=engine is None,
+                 on_submit=(lambda spec: on_start(spec.params["variant"], spec.policy)) if on_start else None)
     result["complete"] = True
     save()
     result["table_md"] = format_gait_table([r for r in rows if r is not None])
@@ -960,16 +981,9 @@ def sweep_map(cfg: MapConfig, engine: Any = None, on_done: Callable[[dict[str, A
         if on_done:
             on_done(map_cell(cfg, pcfgs[spec.digest()], rec))
 
-    own = engine is None
-    engine = engine if engine is not None else LocalEngine(jobs=1)
-    campaign = Campaign(out, engine, verdict=verdict, on_done=finished, name="sweep-map")
-    try:
-        recs = campaign.run_all(specs)
-        if any(r.get("status") == "interrupted" for r in recs):
-            raise KeyboardInterrupt
-    finally:
-        if own:
-            engine.close()
+    campaign = Campaign(out, engine if engine is not None else LocalEngine(jobs=1), verdict=verdict,
+                        on_done=finished, name="sweep-map")
+    recs = run_campaign(campaign, specs, own_engine=engine is None)
     res = {
         "command": "sweep-map",
         "x": {"key": cfg.x.key, "values": list(cfg.x.values)},
@@ -1150,17 +1164,9 @@ def collect_many(specs: Sequence[Any], out_dir: Path, engine: Any = None,
         row = collect_row(rec)
         return row["pass"], row["failed"]
 
-    own = engine is None
-    engine = engine if engine is not None else LocalEngine(jobs=1)
-    campaign = Campaign(out, engine, verdict=verdict, name="collect-many",
-                        on_done=(lambda s, r: on_done(collect_row(r))) if on_done else None)
-    try:
-        recs = campaign.run_all(specs)
-        if any(r.get("status") == "interrupted" for r in recs):
-            raise KeyboardInterrupt
-    finally:
-        if own:
-            engine.close()
+    campaign = Campaign(out, engine if engine is not None else LocalEngine(jobs=1), verdict=verdict,
+                        name="collect-many", on_done=(lambda s, r: on_done(collect_row(r))) if on_done else None)
+    recs = run_campaign(campaign, specs, own_engine=engine is None)
     res = {"command": "collect-many", "rows": [collect_row(r) for r in recs], "campaign": campaign.summary(),
            "out_dir": str(out)}
     (out / "collect.json").write_text(json.dumps(res, indent=2))
