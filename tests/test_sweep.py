@@ -396,7 +396,7 @@ def test_sweep_gait_one_real_short_run(tmp_path: Path) -> None:
     out = tmp_path / "gait"
     res = _cli("sweep-gait", "--policies", "vbl", "--variant", "s1:seed=1", "--duration", "6", "--out", str(out),
                timeout=300)
-    assert res.returncode == 0, res.stdout + res.stderr
+    assert res.returncode == 1, res.stdout + res.stderr  # the run ran (rc 0) but missed the targets
     assert "| s1 | vbl | false |" in res.stdout
     assert "FAIL:" in res.stdout and "distance_m" in res.stdout  # 6 s is too short for the course
     saved = json.loads((out / "sweep.json").read_text())
@@ -406,7 +406,7 @@ def test_sweep_gait_one_real_short_run(tmp_path: Path) -> None:
     assert (run_dir / "report.json").is_file() and (run_dir / "result.json").is_file()
     again = _cli("sweep-gait", "--policies", "vbl", "--variant", "s1:seed=1", "--duration", "6", "--out", str(out),
                  timeout=120)
-    assert again.returncode == 0 and "ran 0," in again.stderr and "reused 1" in again.stderr, again.stderr
+    assert again.returncode == 1 and "ran 0," in again.stderr and "reused 1" in again.stderr, again.stderr
 
 
 def test_sweep_gait_runs_jobs_in_parallel_threads(tmp_path: Path) -> None:
