@@ -1,4 +1,4 @@
-"""Go2 leg kinematics in closed form (numpy only), interface order FR, FL, RR, RL.
+"""Go2 leg kinematics in closed form, interface order FR, FL, RR, RL.
 
 Chain per leg (base frame x forward, y left, z up; go2_facts.md):
 hip joint at ``HIP_OFFSET[leg]`` about x (q0) → thigh joint at (0, ±0.0955, 0) about y (q1,
@@ -8,11 +8,13 @@ hip joint at ``HIP_OFFSET[leg]`` about x (q0) → thigh joint at (0, ±0.0955, 0
     a_x = −L1 s1 + fx c12 + fz s12,   a_z = −L1 c1 − fx s12 + fz c12
     p_foot_base = hip + (a_x, d c0 − a_z s0, d s0 + a_z c0)
 
-These run every 2 ms tick (the robot model, the estimator, every swing leg's IK), so they
-are written for small-input speed: scalar ``math`` on Python floats (cheaper than numpy
-ufuncs on 3- or 4-element arrays), the joint angles read once with ``tolist()``, results
-gathered in a flat Python list and turned into one fresh array per result.
-:func:`feet_kinematics_base` gives positions and Jacobians from one set of sines and cosines.
+These run every 2 ms tick (the robot model, the estimator, every swing leg's IK). The four
+legs' positions and Jacobians (:func:`feet_kinematics_base` and its two halves) and the IK
+(:func:`leg_ik`) run as compiled numba kernels (cached on disk, compiled at import): the
+scalar Python code they replace, kept here as the reference (``_feet_eval_reference``,
+``_leg_ik_reference``), operation for operation in the same order (libm's trigonometry, no
+fast-math), so the values are the same bit for bit (tests/test_kinematics_compiled.py). The
+single-leg helpers stay in Python: scalar ``math`` on Python floats.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit, types
 
 from go2.constants import FOOT_OFFSET, HIP_OFFSET, HOME_Q, JOINT_RANGE, LEGS, THIGH_LENGTH, THIGH_OFFSET_Y
 
@@ -102,9 +105,120 @@ def foot_jacobian_base(leg: int, q_leg: np.ndarray) -> np.ndarray:
     return np.array(jac).reshape(3, 3)
 
 
+# --- Compiled kernels ---------------------------------------------------------------------
+# The constants as arrays, read by the kernels as globals (frozen into the compiled code).
+_K_LEG = np.array(_LEG_CONST, dtype=np.float64)  # (4, 4): hip x, y, z, d [m]
+_K_RANGE = np.array(_RANGE, dtype=np.float64)  # (4, 3, 2): joint ranges [rad]
+
+
+@njit(types.void(types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]), cache=True, nogil=True)
+def _k_feet(q, pos, jac):  # type: ignore[no-untyped-def]
+    """:func:`_leg_into` of the four legs, compiled: positions (4, 3) and Jacobians (4, 3, 3) of
+    the 12 angles q into ``pos``, ``jac``, each value the same chain of operations."""
+    for leg in range(4):
+        hx, hy, hz, d = _K_LEG[leg, 0], _K_LEG[leg, 1], _K_LEG[leg, 2], _K_LEG[leg, 3]
+        q0, q1, q2 = q[3 * leg], q[3 * leg + 1], q[3 * leg + 2]
+        c0, s0 = math.cos(q0), math.sin(q0)
+        c1, s1 = math.cos(q1), math.sin(q1)
+        q12 = q1 + q2
+        c12, s12 = math.cos(q12), math.sin(q12)
+        ax = -_L1 * s1 + _FX * c12 + _FZ * s12
+        az = -_L1 * c1 - _FX * s12 + _FZ * c12
+        pos[leg, 0] = hx + ax
+        pos[leg, 1] = hy + d * c0 - az * s0
+        pos[leg, 2] = hz + d * s0 + az * c0
+        bx = _FX * c12 + _FZ * s12
+        bz = -_FX * s12 + _FZ * c12
+        ax = -_L1 * s1 + bx
+        az = -_L1 * c1 + bz
+        jac[leg, 0, 0], jac[leg, 0, 1], jac[leg, 0, 2] = 0.0, az, bz
+        jac[leg, 1, 0], jac[leg, 1, 1], jac[leg, 1, 2] = -d * s0 - az * c0, ax * s0, bx * s0
+        jac[leg, 2, 0], jac[leg, 2, 1], jac[leg, 2, 2] = d * c0 - az * s0, -ax * c0, -bx * c0
+
+
+@njit(types.float64(types.float64, types.float64, types.float64, types.float64), cache=True, nogil=True)
+def _k_wrap(angle, lo, hi, guess):  # type: ignore[no-untyped-def]
+    """:func:`_wrap_into_range` compiled; NaN for None (angle is finite)."""
+    lo_tol, hi_tol = lo - _RANGE_TOL, hi + _RANGE_TOL
+    if lo_tol <= angle <= hi_tol and hi_tol - lo_tol < _NARROW_RANGE:
+        return angle + 0.0
+    best = math.nan
+    k0 = math.floor((lo - angle) / _TWO_PI)
+    for k in (k0, k0 + 1, k0 + 2):
+        a = angle + k * _TWO_PI
+        if lo_tol <= a <= hi_tol and (math.isnan(best) or abs(a - guess) < abs(best - guess)):
+            best = a
+    return best
+
+
+#: :func:`_k_leg_ik`'s outcomes: the solution, or why there is none (leg_ik's error messages).
+IK_OK, IK_NOT_FINITE, IK_NEAR_AXIS, IK_OUT_OF_REACH, IK_OUT_OF_RANGE = 0, 1, 2, 3, 4
+
+
+@njit(types.int64(types.int64, types.float64, types.float64, types.float64, types.float64, types.float64,
+                  types.float64, types.float64[::1]), cache=True, nogil=True)
+def _k_leg_ik(leg, px, py, pz, g0, g1, g2, out):  # type: ignore[no-untyped-def]
+    """:func:`_leg_ik_reference` compiled: the joint angles into ``out`` (3,) and IK_OK, or the
+    IK_* code of its error (``out`` untouched). The candidates' costs are x·x where the
+    reference squares with ``** 2`` (libm's pow): the same value to the last bit but for a
+    rounding of the pow in a few cases in 10⁴, which could only matter for two candidates of
+    equal cost."""
+    hx, hy, hz, d = _K_LEG[leg, 0], _K_LEG[leg, 1], _K_LEG[leg, 2], _K_LEG[leg, 3]
+    rx = px - hx
+    ry = py - hy
+    rz = pz - hz
+    if not (math.isfinite(rx) and math.isfinite(ry) and math.isfinite(rz)):
+        return IK_NOT_FINITE
+    ryz2 = ry * ry + rz * rz
+    az2 = ryz2 - d * d
+    if az2 < 0.0:
+        return IK_NEAR_AXIS
+    r2 = rx * rx + az2
+    c_knee = (r2 - _L1 * _L1 - _L2 * _L2) / _TWO_L1L2
+    if not -1.0 - 1e-12 <= c_knee <= 1.0 + 1e-12:
+        return IK_OUT_OF_REACH
+    c_knee = c_knee if c_knee > -1.0 else -1.0  # max(-1.0, c_knee)
+    c_knee = c_knee if c_knee < 1.0 else 1.0  # min(1.0, c_knee)
+    knee = math.acos(c_knee)
+    calf = np.empty((2, 3))
+    n_calf = 0
+    for q2_raw in (-knee - _GAMMA, knee - _GAMMA):
+        q2 = _k_wrap(q2_raw, _K_RANGE[leg, 2, 0], _K_RANGE[leg, 2, 1], g2)
+        if not math.isnan(q2):
+            c2, s2 = math.cos(q2), math.sin(q2)
+            wx = _FX * c2 + _FZ * s2
+            wz = -_L1 - _FX * s2 + _FZ * c2
+            calf[n_calf, 0] = q2
+            calf[n_calf, 1] = math.atan2(wz, wx)
+            calf[n_calf, 2] = (q2 - g2) * (q2 - g2)
+            n_calf += 1
+    found = False
+    b0 = b1 = b2 = 0.0
+    best_cost = math.inf
+    az_abs = math.sqrt(az2)
+    hip_dir = math.atan2(rz, ry)
+    for az in (-az_abs, az_abs):
+        q0 = _k_wrap(hip_dir - math.atan2(az, d), _K_RANGE[leg, 0, 0], _K_RANGE[leg, 0, 1], g0)
+        if math.isnan(q0):
+            continue
+        cost0 = (q0 - g0) * (q0 - g0)
+        thigh_dir = math.atan2(az, rx)
+        for j in range(n_calf):
+            q1 = _k_wrap(calf[j, 1] - thigh_dir, _K_RANGE[leg, 1, 0], _K_RANGE[leg, 1, 1], g1)
+            if math.isnan(q1):
+                continue
+            cost = cost0 + (q1 - g1) * (q1 - g1) + calf[j, 2]
+            if cost < best_cost:
+                found, b0, b1, b2, best_cost = True, q0, q1, calf[j, 0], cost
+    if not found:
+        return IK_OUT_OF_RANGE
+    out[0], out[1], out[2] = b0, b1, b2
+    return IK_OK
+
+
 #: The last evaluation of the four legs: (q bytes, positions, Jacobians), both read-only. One
 #: control tick asks for the same q's feet three times (the estimator's positions and Jacobians,
-#: the controller's model), and each evaluation costs ~15 µs of Python trig.
+#: the controller's model).
 _LAST: list = [b"", None, None]
 
 
@@ -114,16 +228,25 @@ def _feet_eval(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     key = qa.tobytes()
     if key == _LAST[0]:
         return _LAST[1], _LAST[2]
-    v = qa.tolist()
-    pos: list[float] = []
-    jac: list[float] = []
-    for leg in range(4):
-        _leg_into(leg, v[3 * leg], v[3 * leg + 1], v[3 * leg + 2], pos, jac)
-    p, J = np.array(pos).reshape(4, 3), np.array(jac).reshape(4, 3, 3)
+    if qa.shape != (12,):
+        p, J = _feet_eval_reference(qa)  # its error for a wrong shape
+    else:
+        p, J = np.empty((4, 3)), np.empty((4, 3, 3))
+        _k_feet(np.ascontiguousarray(qa), p, J)
     p.flags.writeable = False
     J.flags.writeable = False
     _LAST[:] = [key, p, J]
     return p, J
+
+
+def _feet_eval_reference(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (4, 3) and Jacobians (4, 3, 3) in Python (:func:`_k_feet`'s reference)."""
+    v = np.asarray(q, dtype=float).tolist()
+    pos: list[float] = []
+    jac: list[float] = []
+    for leg in range(4):
+        _leg_into(leg, v[3 * leg], v[3 * leg + 1], v[3 * leg + 2], pos, jac)
+    return np.array(pos).reshape(4, 3), np.array(jac).reshape(4, 3, 3)
 
 
 def feet_positions_base(q: np.ndarray) -> np.ndarray:
@@ -177,6 +300,37 @@ def leg_ik(leg: int, p_foot_base: np.ndarray, q_guess: np.ndarray | None = None)
     closest to ``q_guess`` (default: the home pose) is returned. Raises :class:`KinematicsError`
     if the target is out of reach or every solution violates a joint range.
     """
+    _check_leg(leg)
+    if q_guess is None:
+        g0, g1, g2 = _HOME[leg]
+    else:
+        g0, g1, g2 = float(q_guess[0]), float(q_guess[1]), float(q_guess[2])
+    out = np.empty(3)
+    code = _k_leg_ik(int(leg), float(p_foot_base[0]), float(p_foot_base[1]), float(p_foot_base[2]), g0, g1, g2, out)
+    if code != IK_OK:
+        raise ik_error(int(leg), p_foot_base, code)
+    return out
+
+
+def ik_error(leg: int, p_foot_base: np.ndarray, code: int) -> KinematicsError:
+    """The KinematicsError of an IK outcome ``code`` (IK_*) of a target p_foot_base [m, base frame]."""
+    if code == IK_NOT_FINITE:
+        return KinematicsError(f"p_foot_base: {tuple(p_foot_base)!r} is not allowed (finite)")
+    if code == IK_NEAR_AXIS:
+        return KinematicsError(f"{_where(leg, p_foot_base)}: closer than {abs(_D[leg]):.4f} m to the hip axis")
+    if code == IK_OUT_OF_REACH:
+        hx, hy, hz, d = _LEG_CONST[leg]
+        rx, ry, rz = float(p_foot_base[0]) - hx, float(p_foot_base[1]) - hy, float(p_foot_base[2]) - hz
+        r2 = rx * rx + (ry * ry + rz * rz - d * d)
+        return KinematicsError(
+            f"{_where(leg, p_foot_base)}: distance {math.sqrt(r2):.4f} m "
+            f"outside reach [{_REACH_MIN:.4f}, {_REACH_MAX:.4f}] m"
+        )
+    return KinematicsError(f"{_where(leg, p_foot_base)}: every solution is outside the joint ranges")
+
+
+def _leg_ik_reference(leg: int, p_foot_base: np.ndarray, q_guess: np.ndarray | None = None) -> np.ndarray:
+    """:func:`leg_ik` in Python (the reference of :func:`_k_leg_ik`)."""
     _check_leg(leg)
     if q_guess is None:
         g0, g1, g2 = _HOME[leg]
@@ -237,11 +391,17 @@ def leg_ik(leg: int, p_foot_base: np.ndarray, q_guess: np.ndarray | None = None)
 
 
 __all__ = [
+    "IK_NEAR_AXIS",
+    "IK_NOT_FINITE",
+    "IK_OK",
+    "IK_OUT_OF_RANGE",
+    "IK_OUT_OF_REACH",
     "KinematicsError",
     "feet_jacobians_base",
     "feet_kinematics_base",
     "feet_positions_base",
     "foot_jacobian_base",
     "foot_position_base",
+    "ik_error",
     "leg_ik",
 ]
