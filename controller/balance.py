@@ -74,6 +74,7 @@ from controller.selector import (
 )
 from controller.so3 import hat, yaw_rot
 from controller.stand import JointCommand
+from controller import tick_kernels as tk
 from controller.vbl import (
     Q_DIAG_DEFAULT,
     Reference,
@@ -364,6 +365,11 @@ class BalanceController:
         self._Q_R = {
             n: lqr_weights(n, np.array(cfg.q_diag if n == 2 else cfg.q_diag_four), cfg.r_weight) for n in (2, 3, 4)
         }
+        # Per-tick constants and buffers of the compiled path (controller.tick_kernels).
+        self._ki_com = np.array(cfg.ki_com, dtype=float)
+        self._int_decay = math.exp(-CONTROL_DT / cfg.int_decay_s)
+        self._B_buf = {n: np.zeros((N_E, 3 * n)) for n in (2, 3, 4)}  # this tick's B (the QP only reads it)
+        self._ramp_buf = np.zeros(N_LEGS, dtype=bool)
 
     # ---- forces ---------------------------------------------------------------------------
     def _reference_forces(
@@ -373,8 +379,25 @@ class BalanceController:
 
         Support feet (the QP's) and ramping feet (not in the QP: their force is imposed) share
         m g by λ·f_ref(all loaded feet) + (1 − λ)·f_ref(support feet only) with λ the ramping
-        feet's load; a ramping foot gets λ times its all-feet share.
+        feet's load; a ramping foot gets λ times its all-feet share. Compiled
+        (:func:`controller.tick_kernels.k_reference_forces`); where it declines (no reference
+        forces, a non-finite input) :meth:`_reference_forces_numpy` decides (and raises).
         """
+        f = np.empty((N_LEGS, 3))
+        ramp = np.empty(N_LEGS, dtype=bool)
+        try:
+            code = tk.k_reference_forces(float(body.mass_kg), GRAVITY, body.p_com_world, p_contact,
+                                         np.asarray(plan.support, dtype=bool), plan.load, f, ramp)
+        except TypeError:  # an input of another dtype or shape than the kernel's
+            code = tk.USE_NUMPY
+        if code != tk.OK:
+            return self._reference_forces_numpy(plan, body, p_contact)
+        return f, ramp
+
+    def _reference_forces_numpy(
+        self, plan: PhasePlan, body: BodyEstimate, p_contact: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_reference_forces` in numpy (the kernel's reference)."""
         support = plan.support
         ramp = ~support & (plan.load > 0.0)
         f = np.zeros((N_LEGS, 3))
@@ -429,14 +452,15 @@ class BalanceController:
             return False
         return self._refresh_riccati(*model)
 
-    def _refresh_riccati(self, mass_kg: float, I_com_world: np.ndarray, R_d: np.ndarray, r: np.ndarray,
-                         f_loaded: np.ndarray, support: np.ndarray, loaded: np.ndarray) -> bool:
+    def _refresh_riccati(self, mass_kg: float, I_com_world: np.ndarray, R_d: np.ndarray, p_contact: np.ndarray,
+                         p_com: np.ndarray, f_ref4: np.ndarray, support: np.ndarray, ramp: np.ndarray) -> bool:
         mem = self.mem
         job = mem.riccati_job
         if job is None:
             if mem.ticks_since_riccati < self.cfg.riccati_every:
                 return False
-            A, B_all = vbl_matrices(mass_kg, I_com_world, R_d, r, f_loaded)
+            loaded = support | ramp
+            A, B_all = vbl_matrices(mass_kg, I_com_world, R_d, p_contact[loaded] - p_com, f_ref4[loaded])
             Q, R = self._Q_R[int(support.sum())]
             job = SignRiccati(A, B_all[:, np.repeat(support[loaded], 3)], Q, R)
             mem.riccati_job = job
@@ -464,7 +488,11 @@ class BalanceController:
         held: LtiModel | None = None,
     ) -> tuple[JointCommand, BalanceOutput]:
         """One force-controlled tick (FOUR_LEG or TWO_LEG plan). q, dq (12,) measured [rad, rad/s];
-        held: a two-foot model to use instead of this tick's (module docstring)."""
+        held: a two-foot model to use instead of this tick's (module docstring).
+
+        The maths of each step runs in compiled kernels (:mod:`controller.tick_kernels`, the
+        numpy functions of this module as their reference, value for value); this method is the
+        glue, and the rare paths (a whole Riccati solve, a held model, a failure) stay in numpy."""
         cfg, mem = self.cfg, self.mem
         mem.refresh_model = None  # a model noted by an earlier tick whose after_command never came
         if mem.z_d is None or mem.yaw_d is None:
@@ -472,9 +500,7 @@ class BalanceController:
             mem.yaw_d = yaw_of(body.R_world_base)
         support = np.asarray(plan.support, dtype=bool)
         p_contact = ms.p_contact_world
-        ref = build_reference(plan, p_contact, mem.z_d if held is None else held.z_d, mem.yaw_d)
-        x = RigidBodyState(body.p_com_world, body.v_com_world, body.R_world_base, body.w_base)
-        e = error_state(x, ref)
+        ref, e = self._reference_error(plan, p_contact, mem.z_d if held is None else held.z_d, mem.yaw_d, body)
 
         failure = ""
         selector = leave = ""
@@ -485,20 +511,16 @@ class BalanceController:
         qp_res: QPResult | None = None
         source = "qp"
         f_world: np.ndarray | None = None
-        delta_f = np.zeros((N_LEGS, 3))
+        delta_f: np.ndarray | None = None
         try:
             if held is not None:
                 f_world, delta_f, qp_res, failure = self._held_forces(e, support, held)
             else:
                 f_ref4, ramp = self._reference_forces(plan, body, p_contact)
-                loaded = support | ramp
-                # A from every loaded foot's force (the imposed ramp forces move with the CoM error
-                # too); B only for the support feet, the QP's variables. A is only needed for a
-                # Riccati solve; B every tick, from J⁻¹R_dᵀ cached with P (the inertia changes slowly).
-                r = p_contact[loaded] - body.p_com_world
-                key = tuple(bool(x) for x in support)
+                any_ramp = bool(ramp.any())
+                key = tuple(support.tolist())
                 net = None
-                if plan.pair is not None and n_support == 2 and not ramp.any():
+                if plan.pair is not None and n_support == 2 and not any_ramp:
                     net = self.networks.get(plan.pair)  # else four feet, a ramp, or no network: the teacher
                     if net is not None:
                         selector = self._select(plan.pair, e, p_contact[support], ref.R_world_base, body.mass_kg,
@@ -511,6 +533,10 @@ class BalanceController:
                 if mem.P is None or key != mem.P_support or (net is None and mem.P_behind):
                     # A whole solve now: the first tick, a support change, or the teacher taking
                     # over from a network (P was not refreshed while the network acted).
+                    # A from every loaded foot's force (the imposed ramp forces move with the CoM
+                    # error too); B only for the support feet, the QP's variables.
+                    loaded = support | ramp
+                    r = p_contact[loaded] - body.p_com_world
                     A, B_all = vbl_matrices(body.mass_kg, body.I_com_world, ref.R_world_base, r, f_ref4[loaded])
                     B = B_all[:, np.repeat(support[loaded], 3)]
                     ric_fail = self._solve_riccati(A, B, support)
@@ -519,39 +545,35 @@ class BalanceController:
                         failure = ric_fail
                     self._JiRt = inertia_map(body.I_com_world, ref.R_world_base)
                 elif net is None:
-                    # The periodic re-solve runs after the command (after_command), on this tick's model.
-                    mem.refresh_model = (body.mass_kg, body.I_com_world, ref.R_world_base, r, f_ref4[loaded],
-                                         support, loaded)
+                    # The periodic re-solve runs after the command (after_command), on this tick's
+                    # model (these arrays are this tick's and not changed after it).
+                    mem.refresh_model = (body.mass_kg, body.I_com_world, ref.R_world_base, p_contact,
+                                         body.p_com_world, f_ref4, support, ramp)
                 else:
                     mem.P_behind = True  # only the teacher's ticks refresh P: a network's do not use it
                 mem.ticks_since_riccati += 1
-                f_ref = f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
+                f_ref = self._support_forces(support, n_support, e, f_ref4)
                 if mem.P is not None:
                     if net is not None:
                         du = np.asarray(net(e), dtype=float).reshape(2, 3)
-                        f_try = np.zeros((N_LEGS, 3))
-                        f_try[support] = f_ref + du
-                        f_world = guard_forces(
-                            f_try, support, cfg.mu, self._f_lo, self._f_hi
-                        )
-                        f_base = np.zeros((N_LEGS, 3))
-                        f_base[support] = f_ref
-                        delta_f = f_world - f_base
+                        f_world, delta_f = np.empty((N_LEGS, 3)), np.empty((N_LEGS, 3))
+                        tk.k_network_forces(f_ref, du, support, cfg.mu, self._f_lo, self._f_hi, f_world, delta_f)
                         source = "nn"
                     else:
                         if B is None:
-                            B = input_matrix(body.mass_kg, JiRt, p_contact[support] - body.p_com_world)
+                            B = self._B_buf[n_support]
+                            tk.k_input_matrix(float(body.mass_kg), JiRt, p_contact, support, body.p_com_world, B)
                         qp_res = self.qp.solve(e, mem.P, B, f_ref, support, mem.delta_f_prev)
                         if qp_res.ok:
                             f_world, delta_f = qp_res.f_world, qp_res.delta_f
                         else:
                             failure = f"force QP: {qp_res.status}"
-                    if f_world is not None and ramp.any():
+                    if f_world is not None and any_ramp:
                         f_world = f_world.copy()
                         f_world[ramp] = f_ref4[ramp]
         except VblError as exc:
             failure = str(exc)
-        if f_world is None:
+        if f_world is None or delta_f is None:
             source = "previous"
             f_world = np.where((support | (plan.load > 0.0))[:, None], mem.f_prev, 0.0)
             delta_f = np.zeros((N_LEGS, 3))
@@ -580,6 +602,35 @@ class BalanceController:
             leave_two_leg=leave,
         )
         return jc, out
+
+    def _reference_error(
+        self, plan: PhasePlan, p_contact: np.ndarray, z_d: float, yaw_d: float, body: BodyEstimate
+    ) -> tuple[Reference, np.ndarray]:
+        """This tick's reference (:func:`build_reference`) and error state e (12,)
+        (``error_state``), compiled (:func:`controller.tick_kernels.k_reference_error`)."""
+        p, v, R_d, e = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(N_E)
+        a, b = plan.line_legs if plan.line_legs is not None else (-1, -1)
+        try:
+            tk.k_reference_error(plan.com_anchor_xy, float(plan.com_blend), float(plan.com_blend_rate), a, b,
+                                 float(plan.line_frac), p_contact, float(z_d), float(yaw_d), body.p_com_world,
+                                 body.v_com_world, body.R_world_base, body.w_base, p, v, R_d, e)
+        except TypeError:  # an input of another dtype or shape than the kernel's: the numpy code
+            ref = build_reference(plan, p_contact, z_d, yaw_d)
+            x = RigidBodyState(body.p_com_world, body.v_com_world, body.R_world_base, body.w_base)
+            return ref, error_state(x, ref)
+        return Reference(p_com_world=p, v_com_world=v, R_world_base=R_d, w_world=np.zeros(3)), e
+
+    def _support_forces(self, support: np.ndarray, n_support: int, e: np.ndarray, f_ref4: np.ndarray) -> np.ndarray:
+        """The QP's reference forces (n, 3) [N] of the support feet: f_ref4's rows plus the
+        integral term's share (:meth:`_integral_bias`, which it updates), compiled
+        (:func:`controller.tick_kernels.k_support_forces`)."""
+        cfg, mem = self.cfg, self.mem
+        f_ref = np.empty((n_support, 3))
+        f_int = np.empty(3)
+        tk.k_support_forces(f_ref4, support, e, mem.f_int, f_int, self._ki_com, CONTROL_DT, cfg.f_int_max_n,
+                            self._int_decay, f_ref)
+        mem.f_int = f_int
+        return f_ref
 
     def _select(self, pair: str, e: np.ndarray, p_support: np.ndarray, R_heading: np.ndarray,
                 mass_kg: float, com_offset: tuple[float, float] | None = None) -> str:
@@ -653,6 +704,31 @@ class BalanceController:
     def _joint_command(
         self, plan: PhasePlan, ms: ModelState, f_world: np.ndarray, q: np.ndarray, dq: np.ndarray
     ) -> JointCommand:
+        """Stance legs: τ = −J_footᵀR_bᵀf + bias + friction feed-forward, kd only; swing legs:
+        joint PD on the IK of their targets (module docstring, step 6). Compiled
+        (:func:`controller.tick_kernels.k_stance_command`, ``k_swing_leg``); an input the kernels
+        do not take goes to :meth:`_joint_command_numpy`."""
+        cfg = self.cfg
+        p_des, v_des, kp, kd, t_ff = (
+            np.empty(N_MOTORS), np.empty(N_MOTORS), np.empty(N_MOTORS), np.empty(N_MOTORS), np.empty(N_MOTORS)
+        )
+        try:
+            friction = self._friction_ff * np.tanh(dq / cfg.friction_vel_rad_s)  # numpy's tanh, as the reference
+            loaded = plan.support | (plan.load > 0.0)
+            tk.k_stance_command(f_world, ms.R_world_base, ms.J_feet_base, ms.tau_bias, q, dq, self._damping_ff,
+                                friction, loaded, cfg.stance_kd, p_des, v_des, kp, kd, t_ff)
+            for sw in plan.swing:
+                if not tk.k_swing_leg(sw.leg, sw.p_base, sw.v_base, q, ms.J_feet_base, ms.tau_bias, cfg.swing_kp,
+                                      cfg.swing_kd, p_des, v_des, kp, kd, t_ff):
+                    return self._joint_command_numpy(plan, ms, f_world, q, dq)
+        except TypeError:  # an input of another dtype or shape than the kernels'
+            return self._joint_command_numpy(plan, ms, f_world, q, dq)
+        return JointCommand(p_des=p_des, v_des=v_des, kp=kp, kd=kd, t_ff=t_ff)
+
+    def _joint_command_numpy(
+        self, plan: PhasePlan, ms: ModelState, f_world: np.ndarray, q: np.ndarray, dq: np.ndarray
+    ) -> JointCommand:
+        """:meth:`_joint_command` in numpy (the kernels' reference)."""
         cfg = self.cfg
         tau = stance_torques(ms, f_world) + ms.tau_bias
         p_des = np.array(q, dtype=float)

@@ -166,6 +166,26 @@ def _k_clip(f_world, delta, f_ref, stance, c, f_lo, f_hi):  # type: ignore[no-un
     return correction
 
 
+@njit(
+    types.boolean(types.float64[::1], types.boolean[::1], types.float64[:, ::1], types.float64, types.float64,
+                  types.float64, types.float64[:, ::1], types.float64[:, ::1]),
+    cache=True, nogil=True,
+)
+def _k_qp_forces(x, stance, f_ref, c, f_lo, f_hi, delta, f_world):  # type: ignore[no-untyped-def]
+    """OSQP's answer x (12,) as forces: delta (4, 3) = x with the swing rows zero (all zero when
+    x is not finite), f_world = f_ref + delta, then :func:`_k_clip`; whether x is finite (the
+    correction is in ``delta``'s companion: see :meth:`ForceQP.solve`)."""
+    finite = True
+    for i in range(12):
+        if not math.isfinite(x[i]):
+            finite = False
+    for leg in range(4):
+        for k in range(3):
+            delta[leg, k] = x[3 * leg + k] if (finite and stance[leg]) else 0.0
+            f_world[leg, k] = f_ref[leg, k] + delta[leg, k]
+    return finite
+
+
 class _TickSolver:
     """The per-tick ``update(q, l, u)`` + ``solve()`` of one OSQP workspace.
 
@@ -273,7 +293,7 @@ class ForceQP:
         stance_b = np.asarray(stance, dtype=bool)
         if stance_b.shape != (N_LEGS,):
             raise ForceQPError(f"stance: shape {stance_b.shape} is not allowed (needs ({N_LEGS},) bool)")
-        n = int(stance_b.sum())
+        n = int(np.count_nonzero(stance_b))
         if B_stance.shape != (N_E, 3 * n):
             raise ForceQPError(f"B_stance: shape {B_stance.shape} is not allowed (needs ({N_E}, {3 * n}))")
         if f_ref_stance.shape != (n, 3):
@@ -291,23 +311,20 @@ class ForceQP:
             c, 2.0 * cfg.smoothing, cfg.f_min, cfg.f_max, _INF, self._q, self._l, self._u, f_ref.reshape(_N_X),
         )
         x, status, iterations = self._tick_solver.update_solve(self._q, self._l, self._u)
-        ok = status == "solved"
-        if x is None or not np.all(np.isfinite(x)):
-            delta = np.zeros((N_LEGS, 3))
-            ok = False
+        # δf (swing rows zero; all zero for a non-finite answer), f = f_ref + δf; OSQP meets the
+        # constraints to eps_abs + eps_rel·|f| (≈ 3e-4 N at 300 N): the stance forces are clipped
+        # onto the bounds and the pyramid so the legs never get a force outside them (the
+        # correction is reported).
+        delta, f_world = np.empty((N_LEGS, 3)), np.empty((N_LEGS, 3))
+        stance_c = np.ascontiguousarray(stance_b)
+        finite = _k_qp_forces(self._zero_x if x is None else x, stance_c, f_ref, c, cfg.f_min, cfg.f_max, delta,
+                              f_world)
+        correction = _k_clip(f_world, delta, f_ref, stance_c, c, cfg.f_min, cfg.f_max)
+        ok = status == "solved" and x is not None and finite
+        if not ok:
             self.reset_warm_start()
-        else:
-            delta = np.array(x, dtype=float).reshape(N_LEGS, 3)
-            delta[~stance_b] = 0.0
-            if not ok:
-                self.reset_warm_start()
         if status == "maximum iterations reached":
             status = f"{status} ({cfg.max_iter})"
-        f_world = f_ref + delta
-        # OSQP meets the constraints to eps_abs + eps_rel·|f| (≈ 3e-4 N at 300 N): clip the
-        # stance forces onto the bounds and the pyramid so the legs never get a force outside
-        # them; the correction is reported.
-        correction = _k_clip(f_world, delta, f_ref, np.ascontiguousarray(stance_b), c, cfg.f_min, cfg.f_max)
         return QPResult(
             delta_f=delta,
             f_world=f_world,
