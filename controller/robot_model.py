@@ -7,7 +7,9 @@ payload estimator (:mod:`controller.payload`) is for.
 Per tick, from the estimated base pose and velocity and the measured joint angles and rates,
 :meth:`RobotModel.update` writes qpos/qvel into its own ``MjData`` and runs
 ``mj_kinematics`` → ``mj_comPos`` → ``mj_comVel`` → ``mj_rne`` (no acceleration) →
-``mj_subtreeVel`` (≈ 4 µs of MuJoCo). It returns a :class:`ModelState`:
+``mj_subtreeVel`` (≈ 4 µs of MuJoCo); the writes before and the reads after those passes are
+two compiled kernels (:mod:`controller.tick_kernels`, the numpy code kept as their reference in
+``_update_numpy``, the same values bit for bit). It returns a :class:`ModelState`:
 
 * ``p_com_world``, ``v_com_world``: whole-robot CoM [m] and its velocity [m/s] (subtree of the base).
 * ``I_com_world``: composite rotational inertia about that CoM, world axes [kg·m²], the sum of
@@ -30,6 +32,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from controller import tick_kernels as tk
 from go2.constants import N_LEGS, N_MOTORS
 from go2.kinematics import feet_kinematics_base
 from go2.model import RobotConfig, build_robot, indices
@@ -97,6 +100,13 @@ class RobotModel:
         # subtracting 0 from x and y leaves them exactly as they are.
         self._contact_offset = np.zeros((N_LEGS, 3))
         self._contact_offset[:, 2] = self.foot_radius_m
+        # The compiled path (controller.tick_kernels.k_model_state_in/out): index arrays, the base's
+        # rows of MjData as flat views, the robot bodies as one range of cinert rows.
+        self._qpos_adr_k = np.ascontiguousarray(idx.qpos_adr, dtype=np.int64)
+        self._dof_adr_k = np.ascontiguousarray(idx.dof_adr, dtype=np.int64)
+        self._qa, self._va = int(qa), int(va)
+        rows = self._robot_rows
+        self._body_range = (rows.start, rows.stop) if isinstance(rows, slice) else None
 
     def update(
         self,
@@ -117,6 +127,53 @@ class RobotModel:
         dq = np.asarray(dq, dtype=float)
         if q.shape != (N_MOTORS,) or dq.shape != (N_MOTORS,):
             raise RobotModelError(f"q, dq: shapes {q.shape}, {dq.shape} are not allowed (need ({N_MOTORS},))")
+        if self._body_range is None:
+            return self._update_numpy(p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
+        m, d = self.model, self.data
+        try:
+            tk.k_model_state_in(self._qpos, self._qvel, self._qa, self._va, self._qpos_adr_k, self._dof_adr_k,
+                                p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
+        except TypeError:  # an input of another dtype or shape than the kernel's
+            return self._update_numpy(p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, self._bias)
+        mujoco.mj_subtreeVel(m, d)
+        p_feet_base, J_feet_base = feet_kinematics_base(q)
+        I_com, R = np.empty((3, 3)), np.empty((3, 3))
+        p_base, p_com, v_com = np.empty(3), np.empty(3), np.empty(3)
+        p_feet_world, p_contact = np.empty((N_LEGS, 3)), np.empty((N_LEGS, 3))
+        tau_bias = np.empty(N_MOTORS)
+        b0, b1 = self._body_range
+        tk.k_model_state_out(self._cinert, b0, b1, self._xmat_base, self._xpos_base, p_feet_base,
+                             self._contact_offset, self._bias, self._dof_adr_k, self._subtree_com_base,
+                             self._subtree_linvel_base, I_com, R, p_base, p_feet_world, p_contact, tau_bias, p_com,
+                             v_com)
+        return ModelState(
+            mass_kg=self.mass_kg,
+            p_com_world=p_com,
+            v_com_world=v_com,
+            I_com_world=I_com,
+            p_base_world=p_base,
+            R_world_base=R,
+            p_feet_base=p_feet_base,
+            p_feet_world=p_feet_world,
+            p_contact_world=p_contact,
+            J_feet_base=J_feet_base,
+            tau_bias=tau_bias,
+        )
+
+    def _update_numpy(
+        self,
+        p_base_world: np.ndarray,
+        quat_wxyz: np.ndarray,
+        v_base_world: np.ndarray,
+        w_base: np.ndarray,
+        q: np.ndarray,
+        dq: np.ndarray,
+    ) -> ModelState:
+        """:meth:`update` in numpy (the compiled path's reference; q, dq checked (12,) floats)."""
         m, d = self.model, self.data
         self._qpos_base_pos[:] = p_base_world
         self._qpos_base_quat[:] = quat_wxyz

@@ -395,12 +395,69 @@ def k_swing_leg(leg, p_base, v_base, q, J_feet, tau_bias, swing_kp, swing_kd, p_
     return True
 
 
+_I1 = types.Array(types.int64, 1, "C")
+
+
+@njit(types.void(_C1, _C1, _I8, _I8, _I1, _I1, _A1, _A1, _A1, _A1, _A1, _A1), cache=True, nogil=True)
+def k_model_state_in(qpos, qvel, qpos_base, dof_base, qpos_adr, dof_adr, p_base, quat, v_base, w_base, q, dq):  # type: ignore[no-untyped-def]
+    """``RobotModel.update``'s writes into its MjData: the free joint's position, quaternion,
+    linear (world) and angular (body) velocity, and the 12 leg joints' angles and rates at
+    their qpos/qvel addresses."""
+    for k in range(3):
+        qpos[qpos_base + k] = p_base[k]
+        qvel[dof_base + k] = v_base[k]
+        qvel[dof_base + 3 + k] = w_base[k]
+    for k in range(4):
+        qpos[qpos_base + 3 + k] = quat[k]
+    for j in range(12):
+        qpos[qpos_adr[j]] = q[j]
+        qvel[dof_adr[j]] = dq[j]
+
+
+@njit(types.void(_C2, _I8, _I8, _C1, _C1, _A2, _C2, _C1, _I1, _C1, _C1,
+                 _C2, _C2, _C1, _C2, _C2, _C1, _C1, _C1), cache=True, nogil=True)
+def k_model_state_out(cinert, body0, body1, xmat_base, xpos_base, p_feet_base, contact_offset, bias, dof_adr,
+                      subtree_com, subtree_linvel, I_com, R, p_base, p_feet_world, p_contact, tau_bias, p_com,
+                      v_com):  # type: ignore[no-untyped-def]
+    """``RobotModel.update``'s results from its MjData after MuJoCo's passes: the composite
+    inertia I_com (3, 3) (the robot bodies' cinert rows body0..body1−1 summed in order, as
+    numpy's reduce over axis 0), R (3, 3) and p_base of the base, the foot centres
+    p_base + p_feet_base Rᵀ and their lowest points, the legs' bias torques and the CoM and its
+    velocity."""
+    ci = np.empty(10)
+    for c in range(10):
+        ci[c] = cinert[body0, c]
+    for b in range(body0 + 1, body1):
+        for c in range(10):
+            ci[c] = ci[c] + cinert[b, c]
+    I_com[0, 0], I_com[0, 1], I_com[0, 2] = ci[0], ci[3], ci[4]
+    I_com[1, 0], I_com[1, 1], I_com[1, 2] = ci[3], ci[1], ci[5]
+    I_com[2, 0], I_com[2, 1], I_com[2, 2] = ci[4], ci[5], ci[2]
+    for a in range(3):
+        for b in range(3):
+            R[a, b] = xmat_base[3 * a + b]
+        p_base[a] = xpos_base[a]
+        p_com[a] = subtree_com[a]
+        v_com[a] = subtree_linvel[a]
+    for leg in range(4):
+        for j in range(3):
+            s = p_feet_base[leg, 0] * R[j, 0]  # (p_feet_base @ R.T)[leg, j]
+            s = fma(p_feet_base[leg, 1], R[j, 1], s)
+            s = fma(p_feet_base[leg, 2], R[j, 2], s)
+            p_feet_world[leg, j] = p_base[j] + s
+            p_contact[leg, j] = p_feet_world[leg, j] - contact_offset[leg, j]
+    for j in range(12):
+        tau_bias[j] = bias[dof_adr[j]]
+
+
 __all__ = [
     "NO_REFERENCE",
     "OK",
     "USE_NUMPY",
     "fma",
     "k_input_matrix",
+    "k_model_state_in",
+    "k_model_state_out",
     "k_network_forces",
     "k_reference_error",
     "k_reference_forces",

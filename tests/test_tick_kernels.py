@@ -276,3 +276,18 @@ def test_whole_ticks_equal_the_numpy_code(rm: RobotModel, monkeypatch: pytest.Mo
         assert a[1].source == b[1].source and a[1].failure == b[1].failure, k
     assert fast.mem.P is not None and _close(fast.mem.P, slow.mem.P, float(np.max(np.abs(slow.mem.P))))
     assert _close(fast.mem.f_int, slow.mem.f_int, 10.0) and CONTROL_DT > 0
+
+
+def test_robot_model_update_equals_the_numpy_code(rm: RobotModel) -> None:
+    rng = np.random.default_rng(9)
+    other = RobotModel()
+    for k in range(300):
+        quat = rng.normal(0.0, 1.0, 4)
+        args = (rng.normal(0.0, 0.3, 3), quat / np.linalg.norm(quat), rng.normal(0.0, 0.5, 3), rng.normal(0.0, 1.0, 3),
+                HOME_Q + rng.normal(0.0, 0.3, N_MOTORS), rng.normal(0.0, 2.0, N_MOTORS))
+        got = rm.update(*args)
+        want = other._update_numpy(*args)
+        for name in ("p_com_world", "v_com_world", "I_com_world", "p_base_world", "R_world_base", "p_feet_base",
+                     "p_feet_world", "p_contact_world", "J_feet_base", "tau_bias"):
+            assert _close(getattr(got, name), getattr(want, name)), (k, name)
+        assert got.mass_kg == want.mass_kg
