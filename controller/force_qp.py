@@ -43,7 +43,8 @@ class ForceQPError(VblError):
 @dataclass(frozen=True)
 class ForceQPConfig:
     """mu: friction coefficient; f_min, f_max: normal force bounds [N]; r_weight: R = r·I [1/N²·…];
-    smoothing: S = s·I on δu − δu_prev; max_iter, eps_abs, eps_rel: OSQP settings."""
+    smoothing: S = s·I on δu − δu_prev; max_iter, eps_abs, eps_rel, check_termination (ADMM
+    iterations between OSQP's convergence checks; its default): OSQP settings."""
 
     mu: float = MU_DEFAULT
     f_min: float = F_MIN
@@ -53,6 +54,7 @@ class ForceQPConfig:
     max_iter: int = 4000
     eps_abs: float = 1e-6
     eps_rel: float = 1e-6
+    check_termination: int = 25
 
     def __post_init__(self) -> None:
         if not self.mu > 0.0:
@@ -67,6 +69,8 @@ class ForceQPConfig:
             raise ForceQPError(f"smoothing: {self.smoothing} is not allowed (needs >= 0)")
         if not self.max_iter >= 1:
             raise ForceQPError(f"max_iter: {self.max_iter} is not allowed (needs >= 1)")
+        if not self.check_termination >= 1:
+            raise ForceQPError(f"check_termination: {self.check_termination} is not allowed (needs >= 1)")
         if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0):
             raise ForceQPError(
                 f"eps_abs, eps_rel: {self.eps_abs}, {self.eps_rel} are not allowed (need > 0, >= 0)"
@@ -252,6 +256,7 @@ class ForceQP:
             eps_prim_inf=1e-7,
             eps_dual_inf=1e-7,
             adaptive_rho=True,
+            check_termination=cfg.check_termination,
         )
         self._tick_solver = _TickSolver(self._solver)
 
