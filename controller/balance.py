@@ -75,6 +75,7 @@ from controller.selector import (
 from controller.so3 import hat, yaw_rot
 from controller.stand import JointCommand
 from controller import tick_kernels as tk
+from controller.frozen import new_frozen
 from controller.vbl import (
     Q_DIAG_DEFAULT,
     Reference,
@@ -587,7 +588,8 @@ class BalanceController:
             leave = outside_box(e)
             mem.selector_left = bool(leave)
         jc = self._joint_command(plan, ms, f_world, q, dq)
-        out = BalanceOutput(
+        out = new_frozen(
+            BalanceOutput,
             ref=ref,
             e=e,
             delta_f=delta_f,
@@ -618,7 +620,7 @@ class BalanceController:
             ref = build_reference(plan, p_contact, z_d, yaw_d)
             x = RigidBodyState(body.p_com_world, body.v_com_world, body.R_world_base, body.w_base)
             return ref, error_state(x, ref)
-        return Reference(p_com_world=p, v_com_world=v, R_world_base=R_d, w_world=np.zeros(3)), e
+        return new_frozen(Reference, p_com_world=p, v_com_world=v, R_world_base=R_d, w_world=np.zeros(3)), e
 
     def _support_forces(self, support: np.ndarray, n_support: int, e: np.ndarray, f_ref4: np.ndarray) -> np.ndarray:
         """The QP's reference forces (n, 3) [N] of the support feet: f_ref4's rows plus the
@@ -723,7 +725,7 @@ class BalanceController:
                     return self._joint_command_numpy(plan, ms, f_world, q, dq)
         except TypeError:  # an input of another dtype or shape than the kernels'
             return self._joint_command_numpy(plan, ms, f_world, q, dq)
-        return JointCommand(p_des=p_des, v_des=v_des, kp=kp, kd=kd, t_ff=t_ff)
+        return new_frozen(JointCommand, p_des=p_des, v_des=v_des, kp=kp, kd=kd, t_ff=t_ff)
 
     def _joint_command_numpy(
         self, plan: PhasePlan, ms: ModelState, f_world: np.ndarray, q: np.ndarray, dq: np.ndarray

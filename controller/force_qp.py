@@ -26,6 +26,7 @@ import osqp
 import scipy.sparse as sp
 from numba import njit, types
 
+from controller.frozen import new_frozen
 from controller.vbl import VblError
 from go2.constants import F_MAX, F_MIN, MU_DEFAULT, N_E, N_LEGS
 
@@ -108,10 +109,15 @@ def _constraint_matrix(mu: float) -> sp.csc_matrix:
     return A
 
 
+#: Kernel inputs (C order, read-only or not: a plan's support mask is shared read-only between ticks).
+_IN_F1 = types.Array(types.float64, 1, "C", readonly=True)
+_IN_F2 = types.Array(types.float64, 2, "C", readonly=True)
+_IN_B1 = types.Array(types.boolean, 1, "C", readonly=True)
+
+
 @njit(
-    types.void(types.float64[::1], types.float64[::1], types.float64[:, ::1], types.boolean[::1], types.float64,
-               types.float64, types.float64, types.float64, types.float64, types.float64[::1], types.float64[::1],
-               types.float64[::1], types.float64[::1]),
+    types.void(_IN_F1, _IN_F1, _IN_F2, _IN_B1, types.float64, types.float64, types.float64, types.float64,
+               types.float64, types.float64[::1], types.float64[::1], types.float64[::1], types.float64[::1]),
     cache=True, nogil=True,
 )
 def _k_qp_vectors(g, prev, fr, stance, c, two_s, f_min, f_max, inf, q, lo, up, f_ref):  # type: ignore[no-untyped-def]
@@ -142,8 +148,8 @@ def _k_qp_vectors(g, prev, fr, stance, c, two_s, f_min, f_max, inf, q, lo, up, f
 
 
 @njit(
-    types.float64(types.float64[:, ::1], types.float64[:, ::1], types.float64[:, ::1], types.boolean[::1],
-                  types.float64, types.float64, types.float64),
+    types.float64(types.float64[:, ::1], types.float64[:, ::1], _IN_F2, _IN_B1, types.float64, types.float64,
+                  types.float64),
     cache=True, nogil=True,
 )
 def _k_clip(f_world, delta, f_ref, stance, c, f_lo, f_hi):  # type: ignore[no-untyped-def]
@@ -171,8 +177,8 @@ def _k_clip(f_world, delta, f_ref, stance, c, f_lo, f_hi):  # type: ignore[no-un
 
 
 @njit(
-    types.boolean(types.float64[::1], types.boolean[::1], types.float64[:, ::1], types.float64, types.float64,
-                  types.float64, types.float64[:, ::1], types.float64[:, ::1]),
+    types.boolean(_IN_F1, _IN_B1, _IN_F2, types.float64, types.float64, types.float64, types.float64[:, ::1],
+                  types.float64[:, ::1]),
     cache=True, nogil=True,
 )
 def _k_qp_forces(x, stance, f_ref, c, f_lo, f_hi, delta, f_world):  # type: ignore[no-untyped-def]
@@ -330,7 +336,8 @@ class ForceQP:
             self.reset_warm_start()
         if status == "maximum iterations reached":
             status = f"{status} ({cfg.max_iter})"
-        return QPResult(
+        return new_frozen(
+            QPResult,
             delta_f=delta,
             f_world=f_world,
             status=status,

@@ -33,6 +33,7 @@ import mujoco
 import numpy as np
 
 from controller import tick_kernels as tk
+from controller.frozen import new_frozen
 from go2.constants import N_LEGS, N_MOTORS
 from go2.kinematics import feet_kinematics_base
 from go2.model import RobotConfig, build_robot, indices
@@ -150,7 +151,8 @@ class RobotModel:
                              self._contact_offset, self._bias, self._dof_adr_k, self._subtree_com_base,
                              self._subtree_linvel_base, I_com, R, p_base, p_feet_world, p_contact, tau_bias, p_com,
                              v_com)
-        return ModelState(
+        return new_frozen(
+            ModelState,
             mass_kg=self.mass_kg,
             p_com_world=p_com,
             v_com_world=v_com,

@@ -35,6 +35,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from controller.frozen import new_frozen
 from go2.constants import LEGS, N_LEGS, PAIRS
 from go2.scenario import Gait
 
@@ -442,65 +443,128 @@ def _swing_targets(
     return tuple(out)
 
 
-def plan(cfg: ScheduleConfig, s: ScheduleState, ev: ScheduleEvents) -> PhasePlan:
-    """This tick's plan from the (advanced) state and the events."""
-    t = float(ev.t)
-    dt = t - s.t0
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+_ALL_FEET = _readonly(np.ones(N_LEGS, dtype=bool))
+_FULL_LOAD = _readonly(np.ones(N_LEGS))
+_SUPPORT_MASK_RO = {pair: _readonly(m.copy()) for pair, m in _SUPPORT_MASK.items()}
+
+
+@dataclass(frozen=True)
+class _PhaseParts:
+    """What a plan takes from its schedule state alone (the same every tick of that state):
+    mode, pair, support and load (read-only arrays; load None where it changes with time), the
+    CoM anchor (read-only; None before the first anchor), line_legs, and the swing targets of a
+    HOLD (None elsewhere)."""
+
+    mode: Mode
+    pair: str | None
+    support: np.ndarray
+    load: np.ndarray | None
+    anchor: np.ndarray | None
+    line_legs: tuple[int, int] | None
+    swing: tuple[SwingTarget, ...] | None
+
+
+#: The last plan's state and its parts ``[cfg, state, parts]``: a schedule state changes only at a
+#: transition (or a landing), so the parts are built once per phase, not every tick.
+_PARTS_MEMO: list = [None, None, None]
+
+
+def _phase_parts(cfg: ScheduleConfig, s: ScheduleState, ev: ScheduleEvents) -> _PhaseParts:
+    memo = _PARTS_MEMO
+    if memo[1] is s and memo[0] is cfg:
+        return memo[2]
     ph = s.phase
     pair = _current_pair(cfg, s)
-    support = np.ones(N_LEGS, dtype=bool)
-    load = np.ones(N_LEGS)
-    anchor = s.com_anchor_xy if s.com_anchor_xy is not None else np.array(ev.p_com_xy[:2])
-    blend = 0.0
-    blend_rate = 0.0
+    anchor = None if s.com_anchor_xy is None else _readonly(np.array(s.com_anchor_xy, dtype=float))
+    load: np.ndarray | None = _FULL_LOAD
     line_legs = None
-    swing: tuple[SwingTarget, ...] = ()
-    payload_window = False
+    swing = None
     if ph == Phase.STAND_UP or ph == Phase.FAULT:
-        mode = Mode.STAND
-        plan_pair = None
+        mode, plan_pair, support = Mode.STAND, None, _ALL_FEET
     elif ph in _FOUR_LEG_PHASES:
         mode = Mode.FOUR_LEG
         plan_pair = pair if ph in (Phase.SHIFT, Phase.UNLOAD) else None
-        if ph in (Phase.SETTLE, Phase.DONE):
-            if s.reload is not None and dt < cfg.reload_s:
-                support = ~s.reload
-                l0 = cfg.touchdown_load
-                load[s.reload] = l0 + (1.0 - l0) * smoothstep(dt / cfg.reload_s)
-            if ph == Phase.SETTLE:
-                payload_window = dt >= max(cfg.payload_wait_s, cfg.reload_s if s.reload is not None else 0.0)
-        else:
+        support = _ALL_FEET
+        if ph in (Phase.SHIFT, Phase.UNLOAD):
             assert pair is not None
             line_legs = support_legs(pair)
-            if ph == Phase.SHIFT:
-                blend = smoothstep(dt / cfg.shift_s)
-                blend_rate = smoothstep_rate(dt / cfg.shift_s) / cfg.shift_s
-            else:
-                blend = 1.0
-                support = support_mask(pair)
-                load[~support] = 1.0 - smoothstep(dt / cfg.unload_s)
+            if ph == Phase.UNLOAD:
+                support, load = _SUPPORT_MASK_RO[pair], None
     else:
         assert ph in _TWO_LEG_PHASES and pair is not None
         mode = TWO_LEG_MODE[pair]
         plan_pair = pair
-        support = support_mask(pair)
+        support = _SUPPORT_MASK_RO[pair]
+        load = np.ones(N_LEGS)
         load[~support] = 0.0
         if ph == Phase.LOWER and s.landed is not None:
             load[s.landed & ~support] = cfg.touchdown_load
+        _readonly(load)
         line_legs = support_legs(pair)
+        if ph == Phase.HOLD:
+            swing = tuple(
+                SwingTarget(sw.leg, _readonly(sw.p_base), _readonly(sw.v_base))
+                for sw in _swing_targets(cfg, s, pair, 0.0, ev)
+            )
+    parts = _PhaseParts(mode, plan_pair, support, load, anchor, line_legs, swing)
+    memo[:] = [cfg, s, parts]
+    return parts
+
+
+def plan(cfg: ScheduleConfig, s: ScheduleState, ev: ScheduleEvents) -> PhasePlan:
+    """This tick's plan from the (advanced) state and the events.
+
+    What depends on the state alone (mode, support, the anchor, a HOLD's swing targets) is built
+    once per state (:func:`_phase_parts`) and shared, read-only, by its ticks' plans; each tick
+    adds what moves with time (blend, ramping loads, moving swing targets)."""
+    t = float(ev.t)
+    dt = t - s.t0
+    ph = s.phase
+    parts = _phase_parts(cfg, s, ev)
+    support = parts.support
+    load = parts.load
+    anchor = parts.anchor if parts.anchor is not None else np.array(ev.p_com_xy[:2], dtype=float)
+    blend = 0.0
+    blend_rate = 0.0
+    swing: tuple[SwingTarget, ...] = ()
+    payload_window = False
+    if ph in (Phase.SETTLE, Phase.DONE):
+        if s.reload is not None and dt < cfg.reload_s:
+            support = ~s.reload
+            load = np.ones(N_LEGS)
+            l0 = cfg.touchdown_load
+            load[s.reload] = l0 + (1.0 - l0) * smoothstep(dt / cfg.reload_s)
+        if ph == Phase.SETTLE:
+            payload_window = dt >= max(cfg.payload_wait_s, cfg.reload_s if s.reload is not None else 0.0)
+    elif ph == Phase.SHIFT:
+        blend = smoothstep(dt / cfg.shift_s)
+        blend_rate = smoothstep_rate(dt / cfg.shift_s) / cfg.shift_s
+    elif ph == Phase.UNLOAD:
         blend = 1.0
-        swing = _swing_targets(cfg, s, pair, dt, ev)
-    return PhasePlan(
+        load = np.ones(N_LEGS)
+        load[~support] = 1.0 - smoothstep(dt / cfg.unload_s)
+    elif ph in _TWO_LEG_PHASES:
+        blend = 1.0
+        assert parts.pair is not None
+        swing = parts.swing if parts.swing is not None else _swing_targets(cfg, s, parts.pair, dt, ev)
+    assert load is not None
+    return new_frozen(
+        PhasePlan,
         phase=ph,
-        mode=mode,
-        pair=plan_pair,
+        mode=parts.mode,
+        pair=parts.pair,
         t_phase=dt,
         support=support,
         load=load,
-        com_anchor_xy=np.asarray(anchor, dtype=float),
+        com_anchor_xy=anchor,
         com_blend=blend,
         com_blend_rate=blend_rate,
-        line_legs=line_legs,
+        line_legs=parts.line_legs,
         line_frac=s.line_frac,
         swing=swing,
         payload_window=payload_window,

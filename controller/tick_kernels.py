@@ -34,10 +34,11 @@ from go2.kinematics import IK_OK, _k_leg_ik
 _F8 = types.float64
 _I8 = types.int64
 _B1 = types.boolean
-_A1 = types.Array(types.float64, 1, "A")  # an input vector of any layout
-_A2 = types.Array(types.float64, 2, "A")
-_A3 = types.Array(types.float64, 3, "A")
-_AB = types.Array(types.boolean, 1, "A")
+# Inputs: any layout, read-only or not (a plan's arrays are shared read-only between its ticks).
+_A1 = types.Array(types.float64, 1, "A", readonly=True)
+_A2 = types.Array(types.float64, 2, "A", readonly=True)
+_A3 = types.Array(types.float64, 3, "A", readonly=True)
+_AB = types.Array(types.boolean, 1, "A", readonly=True)
 _C1 = types.float64[::1]  # an output buffer (C order)
 _C2 = types.float64[:, ::1]
 
@@ -253,7 +254,7 @@ def k_reference_forces(mass, gravity, p_com, p_contact, support, load, f, ramp):
     return OK
 
 
-@njit(types.void(_C2, _AB, _A1, _A1, _C1, _A1, _F8, _F8, _F8, _C2), cache=True, nogil=True)
+@njit(types.void(_A2, _AB, _A1, _A1, _C1, _A1, _F8, _F8, _F8, _C2), cache=True, nogil=True)
 def k_support_forces(f_ref4, support, e, f_int, f_int_new, ki, dt, f_int_max, decay, f_ref):  # type: ignore[no-untyped-def]
     """``BalanceController._integral_bias`` and the QP's reference forces: the new integral term
     (3,) into f_int_new (on four feet clipped f_int − ki·e_p·dt, else f_int·decay) and
@@ -314,7 +315,7 @@ def k_input_matrix(mass, JiRt, p_contact, support, p_com, B):  # type: ignore[no
         i += 1
 
 
-@njit(types.void(_C2, _A2, _AB, _F8, _A1, _A1, _C2, _C2), cache=True, nogil=True)
+@njit(types.void(_A2, _A2, _AB, _F8, _A1, _A1, _C2, _C2), cache=True, nogil=True)
 def k_network_forces(f_ref, du, support, mu, f_lo, f_hi, f_world, delta_f):  # type: ignore[no-untyped-def]
     """A network tick's forces: f_try = f_ref + δu (the support feet's rows, (n, 3)) onto the
     friction pyramid and the normal bounds (``guard_forces``) into f_world (4, 3), and delta_f =
@@ -395,7 +396,7 @@ def k_swing_leg(leg, p_base, v_base, q, J_feet, tau_bias, swing_kp, swing_kd, p_
     return True
 
 
-_I1 = types.Array(types.int64, 1, "C")
+_I1 = types.Array(types.int64, 1, "C", readonly=True)
 
 
 @njit(types.void(_C1, _C1, _I8, _I8, _I1, _I1, _A1, _A1, _A1, _A1, _A1, _A1), cache=True, nogil=True)

@@ -111,7 +111,8 @@ _K_LEG = np.array(_LEG_CONST, dtype=np.float64)  # (4, 4): hip x, y, z, d [m]
 _K_RANGE = np.array(_RANGE, dtype=np.float64)  # (4, 3, 2): joint ranges [rad]
 
 
-@njit(types.void(types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]), cache=True, nogil=True)
+@njit(types.void(types.Array(types.float64, 1, "C", readonly=True), types.float64[:, ::1], types.float64[:, :, ::1]),
+      cache=True, nogil=True)
 def _k_feet(q, pos, jac):  # type: ignore[no-untyped-def]
     """:func:`_leg_into` of the four legs, compiled: positions (4, 3) and Jacobians (4, 3, 3) of
     the 12 angles q into ``pos``, ``jac``, each value the same chain of operations."""

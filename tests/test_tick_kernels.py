@@ -8,6 +8,7 @@ same errors where the numpy code raises, and whole ticks must agree likewise.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import replace
 
 import numpy as np
@@ -274,6 +275,9 @@ def test_whole_ticks_equal_the_numpy_code(rm: RobotModel, monkeypatch: pytest.Mo
             assert _close(getattr(a[0], name), getattr(b[0], name), 10.0), (k, name)
         assert _close(a[1].f_world, b[1].f_world, 300.0) and _close(a[1].e, b[1].e), k
         assert a[1].source == b[1].source and a[1].failure == b[1].failure, k
+        for obj in (a[0], a[1], a[1].ref, a[1].qp, ms):  # built by controller.frozen.new_frozen: every field
+            if obj is not None:
+                assert set(vars(obj)) == {f.name for f in dataclasses.fields(obj)}, type(obj)
     assert fast.mem.P is not None and _close(fast.mem.P, slow.mem.P, float(np.max(np.abs(slow.mem.P))))
     assert _close(fast.mem.f_int, slow.mem.f_int, 10.0) and CONTROL_DT > 0
 
