@@ -518,7 +518,7 @@ class BalanceController:
                 f_world, delta_f, qp_res, failure = self._held_forces(e, support, held)
             else:
                 f_ref4, ramp = self._reference_forces(plan, body, p_contact)
-                any_ramp = bool(ramp.any())
+                any_ramp = np.count_nonzero(ramp) > 0
                 key = tuple(support.tolist())
                 net = None
                 if plan.pair is not None and n_support == 2 and not any_ramp:

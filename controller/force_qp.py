@@ -177,14 +177,14 @@ def _k_clip(f_world, delta, f_ref, stance, c, f_lo, f_hi):  # type: ignore[no-un
 
 
 @njit(
-    types.boolean(_IN_F1, _IN_B1, _IN_F2, types.float64, types.float64, types.float64, types.float64[:, ::1],
-                  types.float64[:, ::1]),
+    types.Tuple((types.boolean, types.float64))(_IN_F1, _IN_B1, _IN_F2, types.float64, types.float64, types.float64,
+                                                types.float64[:, ::1], types.float64[:, ::1]),
     cache=True, nogil=True,
 )
 def _k_qp_forces(x, stance, f_ref, c, f_lo, f_hi, delta, f_world):  # type: ignore[no-untyped-def]
     """OSQP's answer x (12,) as forces: delta (4, 3) = x with the swing rows zero (all zero when
-    x is not finite), f_world = f_ref + delta, then :func:`_k_clip`; whether x is finite (the
-    correction is in ``delta``'s companion: see :meth:`ForceQP.solve`)."""
+    x is not finite), f_world = f_ref + delta, then :func:`_k_clip`. (x finite, the largest
+    correction of the clipping [N])."""
     finite = True
     for i in range(12):
         if not math.isfinite(x[i]):
@@ -193,7 +193,7 @@ def _k_qp_forces(x, stance, f_ref, c, f_lo, f_hi, delta, f_world):  # type: igno
         for k in range(3):
             delta[leg, k] = x[3 * leg + k] if (finite and stance[leg]) else 0.0
             f_world[leg, k] = f_ref[leg, k] + delta[leg, k]
-    return finite
+    return finite, _k_clip(f_world, delta, f_ref, stance, c, f_lo, f_hi)
 
 
 class _TickSolver:
@@ -219,7 +219,7 @@ class _TickSolver:
         """(x, status text, iterations) of the problem with these q, l, u."""
         if self.direct:
             ext = self._ext
-            ext.update_data_vec(q=q, l=lo, u=up)
+            ext.update_data_vec(q, lo, up)  # positional: pybind11 matches keywords at ~0.7 µs a call
             ext.solve()
             info = ext.info
             return ext.solution.x, str(info.status), int(info.iter)
@@ -245,6 +245,7 @@ class ForceQP:
         self._l = np.zeros(_N_ROWS)
         self._u = np.zeros(_N_ROWS)
         self._f_ref_all = np.zeros((N_LEGS, 3))
+        self._f_ref_flat = self._f_ref_all.reshape(_N_X)  # a view
         self._zero_x = np.zeros(_N_X)
         self._solver = osqp.OSQP()
         self._solver.setup(
@@ -313,24 +314,30 @@ class ForceQP:
         cfg = self.cfg
         c = self._c
         g = B_stance.T @ (P @ e)  # (3n,)
-        prev = self._zero_x if delta_f_prev is None else np.reshape(delta_f_prev, _N_X)
-        fr = f_ref_stance if f_ref_stance.dtype == np.float64 else np.asarray(f_ref_stance, dtype=float)
+        if delta_f_prev is None:
+            prev = self._zero_x
+        else:
+            prev = delta_f_prev.reshape(_N_X) if isinstance(delta_f_prev, np.ndarray) else np.reshape(delta_f_prev, _N_X)
         f_ref = self._f_ref_all
-        _k_qp_vectors(
-            np.ascontiguousarray(g), np.ascontiguousarray(prev, dtype=float), np.ascontiguousarray(fr),
-            np.ascontiguousarray(stance_b),
-            c, 2.0 * cfg.smoothing, cfg.f_min, cfg.f_max, _INF, self._q, self._l, self._u, f_ref.reshape(_N_X),
-        )
+        try:  # the every-tick case: float64 arrays in C order, as the teacher passes them
+            _k_qp_vectors(g, prev, f_ref_stance, stance_b, c, 2.0 * cfg.smoothing, cfg.f_min, cfg.f_max, _INF,
+                          self._q, self._l, self._u, self._f_ref_flat)
+        except TypeError:
+            fr = f_ref_stance if f_ref_stance.dtype == np.float64 else np.asarray(f_ref_stance, dtype=float)
+            _k_qp_vectors(
+                np.ascontiguousarray(g), np.ascontiguousarray(prev, dtype=float), np.ascontiguousarray(fr),
+                np.ascontiguousarray(stance_b), c, 2.0 * cfg.smoothing, cfg.f_min, cfg.f_max, _INF, self._q,
+                self._l, self._u, self._f_ref_flat,
+            )
+            stance_b = np.ascontiguousarray(stance_b)
         x, status, iterations = self._tick_solver.update_solve(self._q, self._l, self._u)
         # δf (swing rows zero; all zero for a non-finite answer), f = f_ref + δf; OSQP meets the
         # constraints to eps_abs + eps_rel·|f| (≈ 3e-4 N at 300 N): the stance forces are clipped
         # onto the bounds and the pyramid so the legs never get a force outside them (the
         # correction is reported).
         delta, f_world = np.empty((N_LEGS, 3)), np.empty((N_LEGS, 3))
-        stance_c = np.ascontiguousarray(stance_b)
-        finite = _k_qp_forces(self._zero_x if x is None else x, stance_c, f_ref, c, cfg.f_min, cfg.f_max, delta,
-                              f_world)
-        correction = _k_clip(f_world, delta, f_ref, stance_c, c, cfg.f_min, cfg.f_max)
+        finite, correction = _k_qp_forces(self._zero_x if x is None else x, stance_b, f_ref, c, cfg.f_min,
+                                          cfg.f_max, delta, f_world)
         ok = status == "solved" and x is not None and finite
         if not ok:
             self.reset_warm_start()

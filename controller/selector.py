@@ -49,6 +49,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, types
 
 from go2.constants import CONTROL_DT, E_P, E_R, E_V, E_W, N_E, SAFETY_BOX
 
@@ -105,12 +106,30 @@ class CertifiedRegion:
         return float(x @ self.P @ x)
 
 
+_IN_F1 = types.Array(types.float64, 1, "A", readonly=True)
+
+
+@njit(types.boolean(_IN_F1, _IN_F1), cache=True, nogil=True)
+def _k_inside_box(e, box):  # type: ignore[no-untyped-def]
+    """``(np.abs(e) <= box).all()`` compiled (a NaN is outside)."""
+    if e.shape[0] != box.shape[0]:
+        return False
+    for i in range(e.shape[0]):
+        if not abs(e[i]) <= box[i]:
+            return False
+    return True
+
+
 def outside_box(e: np.ndarray, box: np.ndarray = SAFETY_BOX) -> str:
     """'' if |e_i| ≤ box_i for every component, else which part left the box and by how much
     (a NaN component is outside)."""
     e = np.asarray(e, dtype=float)
-    if (np.abs(e) <= box).all():
-        return ""  # the every-tick case: one comparison
+    try:
+        inside = _k_inside_box(e, box) if e.shape == box.shape else bool((np.abs(e) <= box).all())
+    except TypeError:  # a box of another dtype than the kernel's
+        inside = bool((np.abs(e) <= box).all())
+    if inside:
+        return ""  # the every-tick case: one compiled check
     for name, sl, unit in _PARTS:
         over = ~(np.abs(e[sl]) <= box[sl])  # NaN counts as outside
         if over.any():

@@ -295,3 +295,19 @@ def test_robot_model_update_equals_the_numpy_code(rm: RobotModel) -> None:
                      "p_feet_world", "p_contact_world", "J_feet_base", "tau_bias"):
             assert _close(getattr(got, name), getattr(want, name)), (k, name)
         assert got.mass_kg == want.mass_kg
+
+
+def test_inside_box_equals_numpy() -> None:
+    from controller.selector import _k_inside_box, outside_box
+    from go2.constants import SAFETY_BOX
+
+    rng = np.random.default_rng(10)
+    n_out = 0
+    for k in range(5000):
+        e = rng.normal(0.0, 0.2, 12) * (rng.random(12) < 0.5)
+        if k % 97 == 0:
+            e[k % 12] = np.nan
+        want = bool((np.abs(e) <= SAFETY_BOX).all())
+        assert _k_inside_box(e, SAFETY_BOX) == want and (outside_box(e) == "") == want, k
+        n_out += not want
+    assert 500 < n_out < 4500
