@@ -268,6 +268,10 @@ class LtiModel:
     P: np.ndarray
 
 
+#: The kernels' stand-in for an absent swing target.
+_NO_TARGET = np.zeros(3)
+_NO_TARGET.flags.writeable = False
+
 #: Leg of each motor row (interface order): ``mask[_LEG_OF_ROW]`` is ``np.repeat(mask, 3)``.
 _LEG_OF_ROW = np.repeat(np.arange(N_LEGS), 3)
 
@@ -708,21 +712,36 @@ class BalanceController:
     ) -> JointCommand:
         """Stance legs: τ = −J_footᵀR_bᵀf + bias + friction feed-forward, kd only; swing legs:
         joint PD on the IK of their targets (module docstring, step 6). Compiled
-        (:func:`controller.tick_kernels.k_stance_command`, ``k_swing_leg``); an input the kernels
-        do not take goes to :meth:`_joint_command_numpy`."""
+        (:func:`controller.tick_kernels.k_joint_command`: the stance legs and up to two swing legs
+        in one call); an input the kernels do not take goes to :meth:`_joint_command_numpy`."""
         cfg = self.cfg
         p_des, v_des, kp, kd, t_ff = (
             np.empty(N_MOTORS), np.empty(N_MOTORS), np.empty(N_MOTORS), np.empty(N_MOTORS), np.empty(N_MOTORS)
         )
+        swing = plan.swing
         try:
             friction = self._friction_ff * np.tanh(dq / cfg.friction_vel_rad_s)  # numpy's tanh, as the reference
-            loaded = plan.support | (plan.load > 0.0)
-            tk.k_stance_command(f_world, ms.R_world_base, ms.J_feet_base, ms.tau_bias, q, dq, self._damping_ff,
-                                friction, loaded, cfg.stance_kd, p_des, v_des, kp, kd, t_ff)
-            for sw in plan.swing:
-                if not tk.k_swing_leg(sw.leg, sw.p_base, sw.v_base, q, ms.J_feet_base, ms.tau_bias, cfg.swing_kp,
-                                      cfg.swing_kd, p_des, v_des, kp, kd, t_ff):
-                    return self._joint_command_numpy(plan, ms, f_world, q, dq)
+            if len(swing) <= 2:
+                a = swing[0] if swing else None
+                b = swing[1] if len(swing) == 2 else None
+                done = tk.k_joint_command(
+                    f_world, ms.R_world_base, ms.J_feet_base, ms.tau_bias, q, dq, self._damping_ff, friction,
+                    plan.support, plan.load, cfg.stance_kd, cfg.swing_kp, cfg.swing_kd,
+                    -1 if a is None else a.leg, _NO_TARGET if a is None else a.p_base,
+                    _NO_TARGET if a is None else a.v_base, -1 if b is None else b.leg,
+                    _NO_TARGET if b is None else b.p_base, _NO_TARGET if b is None else b.v_base,
+                    p_des, v_des, kp, kd, t_ff,
+                )
+            else:
+                tk.k_stance_command(f_world, ms.R_world_base, ms.J_feet_base, ms.tau_bias, q, dq, self._damping_ff,
+                                    friction, plan.support, plan.load, cfg.stance_kd, p_des, v_des, kp, kd, t_ff)
+                done = all(
+                    tk.k_swing_leg(sw.leg, sw.p_base, sw.v_base, q, ms.J_feet_base, ms.tau_bias, cfg.swing_kp,
+                                   cfg.swing_kd, p_des, v_des, kp, kd, t_ff)
+                    for sw in swing
+                )
+            if not done:
+                return self._joint_command_numpy(plan, ms, f_world, q, dq)
         except TypeError:  # an input of another dtype or shape than the kernels'
             return self._joint_command_numpy(plan, ms, f_world, q, dq)
         return new_frozen(JointCommand, p_des=p_des, v_des=v_des, kp=kp, kd=kd, t_ff=t_ff)

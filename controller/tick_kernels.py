@@ -342,16 +342,17 @@ def k_network_forces(f_ref, du, support, mu, f_lo, f_hi, f_world, delta_f):  # t
         i += 1
 
 
-@njit(types.void(_A2, _A2, _A3, _A1, _A1, _A1, _A1, _A1, _AB, _F8, _C1, _C1, _C1, _C1, _C1),
+@njit(types.void(_A2, _A2, _A3, _A1, _A1, _A1, _A1, _A1, _AB, _A1, _F8, _C1, _C1, _C1, _C1, _C1),
       cache=True, nogil=True)
-def k_stance_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_term, loaded, kd_stance,
+def k_stance_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_term, support, load, kd_stance,
                      p_des, v_des, kp, kd, t_ff):  # type: ignore[no-untyped-def]
     """The stance part of ``BalanceController._joint_command``: τ = −J_footᵀR_bᵀf + τ_bias, plus
-    on loaded legs the feed-forward damping_ff·q̇ + friction_term (= friction_ff·tanh(q̇/v_s),
-    numpy's tanh); p_des = q, v_des = kp = 0, kd = kd_stance."""
+    on loaded legs (support or load > 0) the feed-forward damping_ff·q̇ + friction_term
+    (= friction_ff·tanh(q̇/v_s), numpy's tanh); p_des = q, v_des = kp = 0, kd = kd_stance."""
     fb = np.empty((4, 3))
     _matmul_into(f_world, R, fb)  # rows R_bᵀ f_i
     for leg in range(4):
+        loaded = support[leg] or load[leg] > 0.0
         for j in range(3):
             s = fb[leg, 0] * J_feet[leg, 0, j]
             s = fma(fb[leg, 1], J_feet[leg, 1, j], s)
@@ -359,7 +360,7 @@ def k_stance_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_t
             row = 3 * leg + j
             tau = -s + tau_bias[row]
             ff = damping_ff[row] * dq[row] + friction_term[row]
-            t_ff[row] = tau + (ff if loaded[leg] else 0.0)
+            t_ff[row] = tau + (ff if loaded else 0.0)
             p_des[row] = q[row]
             v_des[row] = 0.0
             kp[row] = 0.0
@@ -393,6 +394,24 @@ def k_swing_leg(leg, p_base, v_base, q, J_feet, tau_bias, swing_kp, swing_kd, p_
         kp[r + k] = swing_kp
         kd[r + k] = swing_kd
         t_ff[r + k] = tau_bias[r + k]
+    return True
+
+
+@njit(_B1(_A2, _A2, _A3, _A1, _A1, _A1, _A1, _A1, _AB, _A1, _F8, _F8, _F8, _I8, _A1, _A1, _I8, _A1, _A1,
+          _C1, _C1, _C1, _C1, _C1), cache=True, nogil=True)
+def k_joint_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_term, support, load, kd_stance,
+                    swing_kp, swing_kd, leg_a, p_a, v_a, leg_b, p_b, v_b, p_des, v_des, kp, kd, t_ff):  # type: ignore[no-untyped-def]
+    """:func:`k_stance_command` and then :func:`k_swing_leg` for up to two swing legs (leg_a,
+    leg_b; −1: none) in one call; False where a swing leg has a non-finite input (the outputs are
+    then incomplete)."""
+    k_stance_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_term, support, load, kd_stance,
+                     p_des, v_des, kp, kd, t_ff)
+    if leg_a >= 0 and not k_swing_leg(leg_a, p_a, v_a, q, J_feet, tau_bias, swing_kp, swing_kd, p_des, v_des, kp,
+                                      kd, t_ff):
+        return False
+    if leg_b >= 0 and not k_swing_leg(leg_b, p_b, v_b, q, J_feet, tau_bias, swing_kp, swing_kd, p_des, v_des, kp,
+                                      kd, t_ff):
+        return False
     return True
 
 
@@ -457,6 +476,7 @@ __all__ = [
     "USE_NUMPY",
     "fma",
     "k_input_matrix",
+    "k_joint_command",
     "k_model_state_in",
     "k_model_state_out",
     "k_network_forces",
