@@ -89,7 +89,7 @@ from controller.vbl import (
 )
 from go2 import gesv
 from go2.constants import CONTROL_DT, E_P, E_V, E_W, F_MAX, F_MIN, GRAVITY, N_E, N_LEGS, N_MOTORS
-from go2.kinematics import KinematicsError, leg_ik
+from go2.kinematics import KinematicsError, k_swing_ik, leg_ik
 
 #: A two-leg δu source: e (12,) → δu (6,) [N] of the two stance feet, interface order.
 DuPolicy = Callable[[np.ndarray], np.ndarray]
@@ -562,12 +562,16 @@ class BalanceController:
                     if net is not None:
                         du = np.asarray(net(e), dtype=float).reshape(2, 3)
                         f_world, delta_f = np.empty((N_LEGS, 3)), np.empty((N_LEGS, 3))
-                        tk.k_network_forces(f_ref, du, support, cfg.mu, self._f_lo, self._f_hi, f_world, delta_f)
+                        if not tk.k_network_forces(f_ref, du, support, cfg.mu, self._f_lo, self._f_hi, f_world,
+                                                   delta_f):
+                            f_world, delta_f = self._network_forces_numpy(f_ref, du, support)
                         source = "nn"
                     else:
                         if B is None:
                             B = self._B_buf[n_support]
-                            tk.k_input_matrix(float(body.mass_kg), JiRt, p_contact, support, body.p_com_world, B)
+                            if not tk.k_input_matrix(float(body.mass_kg), JiRt, p_contact, support,
+                                                     body.p_com_world, B):
+                                B = input_matrix(body.mass_kg, JiRt, p_contact[support] - body.p_com_world)
                         qp_res = self.qp.solve(e, mem.P, B, f_ref, support, mem.delta_f_prev)
                         if qp_res.ok:
                             f_world, delta_f = qp_res.f_world, qp_res.delta_f
@@ -617,10 +621,12 @@ class BalanceController:
         p, v, R_d, e = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(N_E)
         a, b = plan.line_legs if plan.line_legs is not None else (-1, -1)
         try:
-            tk.k_reference_error(plan.com_anchor_xy, float(plan.com_blend), float(plan.com_blend_rate), a, b,
-                                 float(plan.line_frac), p_contact, float(z_d), float(yaw_d), body.p_com_world,
-                                 body.v_com_world, body.R_world_base, body.w_base, p, v, R_d, e)
-        except TypeError:  # an input of another dtype or shape than the kernel's: the numpy code
+            done = tk.k_reference_error(plan.com_anchor_xy, float(plan.com_blend), float(plan.com_blend_rate), a, b,
+                                        float(plan.line_frac), p_contact, float(z_d), float(yaw_d), body.p_com_world,
+                                        body.v_com_world, body.R_world_base, body.w_base, p, v, R_d, e)
+        except TypeError:  # an input of another dtype than the kernel's
+            done = False
+        if not done:  # the numpy code
             ref = build_reference(plan, p_contact, z_d, yaw_d)
             x = RigidBodyState(body.p_com_world, body.v_com_world, body.R_world_base, body.w_base)
             return ref, error_state(x, ref)
@@ -633,10 +639,26 @@ class BalanceController:
         cfg, mem = self.cfg, self.mem
         f_ref = np.empty((n_support, 3))
         f_int = np.empty(3)
-        tk.k_support_forces(f_ref4, support, e, mem.f_int, f_int, self._ki_com, CONTROL_DT, cfg.f_int_max_n,
-                            self._int_decay, f_ref)
+        try:
+            done = tk.k_support_forces(f_ref4, support, e, mem.f_int, f_int, self._ki_com, CONTROL_DT,
+                                       cfg.f_int_max_n, self._int_decay, f_ref)
+        except TypeError:  # an input of another dtype than the kernel's
+            done = False
+        if not done:
+            return f_ref4[support] + self._integral_bias(support, e, f_ref4[support])
         mem.f_int = f_int
         return f_ref
+
+    def _network_forces_numpy(self, f_ref: np.ndarray, du: np.ndarray, support: np.ndarray
+                              ) -> tuple[np.ndarray, np.ndarray]:
+        """A network tick's f_world and delta_f (4, 3) [N] in numpy
+        (:func:`controller.tick_kernels.k_network_forces`'s reference)."""
+        f_try = np.zeros((N_LEGS, 3))
+        f_try[support] = f_ref + du
+        f_world = guard_forces(f_try, support, self.cfg.mu, self._f_lo, self._f_hi)
+        f_base = np.zeros((N_LEGS, 3))
+        f_base[support] = f_ref
+        return f_world, f_world - f_base
 
     def _select(self, pair: str, e: np.ndarray, p_support: np.ndarray, R_heading: np.ndarray,
                 mass_kg: float, com_offset: tuple[float, float] | None = None) -> str:
@@ -711,9 +733,10 @@ class BalanceController:
         self, plan: PhasePlan, ms: ModelState, f_world: np.ndarray, q: np.ndarray, dq: np.ndarray
     ) -> JointCommand:
         """Stance legs: τ = −J_footᵀR_bᵀf + bias + friction feed-forward, kd only; swing legs:
-        joint PD on the IK of their targets (module docstring, step 6). Compiled
-        (:func:`controller.tick_kernels.k_joint_command`: the stance legs and up to two swing legs
-        in one call); an input the kernels do not take goes to :meth:`_joint_command_numpy`."""
+        joint PD on the IK of their targets (module docstring, step 6). Compiled: each swing leg's IK
+        (:func:`go2.kinematics.k_swing_ik`), then the stance legs and up to two swing legs in one
+        call (:func:`controller.tick_kernels.k_joint_command`); an input the kernels do not take
+        goes to :meth:`_joint_command_numpy`."""
         cfg = self.cfg
         p_des, v_des, kp, kd, t_ff = (
             np.empty(N_MOTORS), np.empty(N_MOTORS), np.empty(N_MOTORS), np.empty(N_MOTORS), np.empty(N_MOTORS)
@@ -724,22 +747,25 @@ class BalanceController:
             if len(swing) <= 2:
                 a = swing[0] if swing else None
                 b = swing[1] if len(swing) == 2 else None
+                q_a, q_b = np.empty(3), np.empty(3)
+                ik_a = -1 if a is None else k_swing_ik(a.leg, a.p_base, q, q_a)
+                ik_b = -1 if b is None else k_swing_ik(b.leg, b.p_base, q, q_b)
                 done = tk.k_joint_command(
                     f_world, ms.R_world_base, ms.J_feet_base, ms.tau_bias, q, dq, self._damping_ff, friction,
                     plan.support, plan.load, cfg.stance_kd, cfg.swing_kp, cfg.swing_kd,
-                    -1 if a is None else a.leg, _NO_TARGET if a is None else a.p_base,
-                    _NO_TARGET if a is None else a.v_base, -1 if b is None else b.leg,
-                    _NO_TARGET if b is None else b.p_base, _NO_TARGET if b is None else b.v_base,
+                    -1 if a is None else a.leg, ik_a, q_a, _NO_TARGET if a is None else a.v_base,
+                    -1 if b is None else b.leg, ik_b, q_b, _NO_TARGET if b is None else b.v_base,
                     p_des, v_des, kp, kd, t_ff,
                 )
             else:
-                tk.k_stance_command(f_world, ms.R_world_base, ms.J_feet_base, ms.tau_bias, q, dq, self._damping_ff,
-                                    friction, plan.support, plan.load, cfg.stance_kd, p_des, v_des, kp, kd, t_ff)
-                done = all(
-                    tk.k_swing_leg(sw.leg, sw.p_base, sw.v_base, q, ms.J_feet_base, ms.tau_bias, cfg.swing_kp,
-                                   cfg.swing_kd, p_des, v_des, kp, kd, t_ff)
-                    for sw in swing
-                )
+                done = tk.k_stance_command(f_world, ms.R_world_base, ms.J_feet_base, ms.tau_bias, q, dq,
+                                           self._damping_ff, friction, plan.support, plan.load, cfg.stance_kd,
+                                           p_des, v_des, kp, kd, t_ff)
+                for sw in swing:
+                    q_t = np.empty(3)
+                    code = k_swing_ik(sw.leg, sw.p_base, q, q_t)
+                    done = done and tk.k_swing_leg(sw.leg, code, q_t, sw.v_base, q, ms.J_feet_base, ms.tau_bias,
+                                                   cfg.swing_kp, cfg.swing_kd, p_des, v_des, kp, kd, t_ff)
             if not done:
                 return self._joint_command_numpy(plan, ms, f_world, q, dq)
         except TypeError:  # an input of another dtype or shape than the kernels'

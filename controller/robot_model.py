@@ -132,9 +132,11 @@ class RobotModel:
             return self._update_numpy(p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
         m, d = self.model, self.data
         try:
-            tk.k_model_state_in(self._qpos, self._qvel, self._qa, self._va, self._qpos_adr_k, self._dof_adr_k,
-                                p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
-        except TypeError:  # an input of another dtype or shape than the kernel's
+            done = tk.k_model_state_in(self._qpos, self._qvel, self._qa, self._va, self._qpos_adr_k,
+                                       self._dof_adr_k, p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
+        except TypeError:  # an input of another dtype than the kernel's
+            done = False
+        if not done:
             return self._update_numpy(p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)

@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit, types
 from numba.extending import intrinsic
 
-from go2.kinematics import IK_OK, _k_leg_ik
+from go2.kinematics import IK_BAD_INPUT, IK_OK
 
 _F8 = types.float64
 _I8 = types.int64
@@ -85,13 +85,31 @@ def _matmul_tn_into(A, B, out):  # type: ignore[no-untyped-def]
             out[i, j] = s
 
 
-@njit(types.void(_A1, _F8, _F8, _I8, _I8, _F8, _A2, _F8, _F8, _A1, _A1, _A2, _A1, _C1, _C1, _C2, _C1),
+@njit(nogil=True)
+def _is_1(a, n):  # type: ignore[no-untyped-def]
+    return a.shape[0] == n
+
+
+@njit(nogil=True)
+def _is_2(a, n, m):  # type: ignore[no-untyped-def]
+    return a.shape[0] == n and a.shape[1] == m
+
+
+# Each kernel checks the shapes of its arrays first (numba does not check indices) and returns
+# False (USE_NUMPY) for others: the numpy code then decides, and raises where it would.
+
+
+@njit(_B1(_A1, _F8, _F8, _I8, _I8, _F8, _A2, _F8, _F8, _A1, _A1, _A2, _A1, _C1, _C1, _C2, _C1),
       cache=True, nogil=True)
 def k_reference_error(anchor, blend, blend_rate, line_a, line_b, line_frac, p_contact, z_d, yaw_d,
                       p_com, v_com, R, w, p_ref, v_ref, R_d, e):  # type: ignore[no-untyped-def]
     """``build_reference`` and ``error_state`` of one tick: the reference p_ref, v_ref (3,),
     R_d (3, 3) and e (12,) into the buffers. line_a, line_b: the plan's line_legs (−1: none);
-    the desired angular velocity is zero."""
+    the desired angular velocity is zero. False for arrays of other shapes."""
+    if not (_is_1(anchor, 2) and _is_2(p_contact, 4, 3) and _is_1(p_com, 3) and _is_1(v_com, 3) and _is_2(R, 3, 3)
+            and _is_1(w, 3) and _is_1(p_ref, 3) and _is_1(v_ref, 3) and _is_2(R_d, 3, 3) and _is_1(e, 12)
+            and -1 <= line_a < 4 and -1 <= line_b < 4 and (line_a >= 0) == (line_b >= 0)):
+        return False
     p_ref[0], p_ref[1] = anchor[0], anchor[1]
     v_ref[0] = v_ref[1] = v_ref[2] = 0.0
     if line_a >= 0 and blend > 0.0:
@@ -114,6 +132,7 @@ def k_reference_error(anchor, blend, blend_rate, line_a, line_b, line_frac, p_co
     e[6] = 0.5 * (E[2, 1] - E[1, 2])
     e[7] = 0.5 * (E[0, 2] - E[2, 0])
     e[8] = 0.5 * (E[1, 0] - E[0, 1])
+    return True
 
 
 @njit(nogil=True)
@@ -194,7 +213,10 @@ def _scatter_z(fz, mask, f):  # type: ignore[no-untyped-def]
 def k_reference_forces(mass, gravity, p_com, p_contact, support, load, f, ramp):  # type: ignore[no-untyped-def]
     """``BalanceController._reference_forces``: the reference forces (4, 3) [N] of every loaded
     foot into f and the ramping feet into ``ramp``; OK, NO_REFERENCE (the support feet's forces
-    do not exist) or USE_NUMPY (a non-finite input, a mass <= 0)."""
+    do not exist) or USE_NUMPY (a non-finite input, a mass <= 0, other shapes)."""
+    if not (_is_1(p_com, 3) and _is_2(p_contact, 4, 3) and _is_1(support, 4) and _is_1(load, 4) and _is_2(f, 4, 3)
+            and _is_1(ramp, 4)):
+        return USE_NUMPY
     if not (math.isfinite(mass) and mass > 0.0 and math.isfinite(gravity)):
         return USE_NUMPY
     for k in range(3):
@@ -254,15 +276,21 @@ def k_reference_forces(mass, gravity, p_com, p_contact, support, load, f, ramp):
     return OK
 
 
-@njit(types.void(_A2, _AB, _A1, _A1, _C1, _A1, _F8, _F8, _F8, _C2), cache=True, nogil=True)
+@njit(_B1(_A2, _AB, _A1, _A1, _C1, _A1, _F8, _F8, _F8, _C2), cache=True, nogil=True)
 def k_support_forces(f_ref4, support, e, f_int, f_int_new, ki, dt, f_int_max, decay, f_ref):  # type: ignore[no-untyped-def]
     """``BalanceController._integral_bias`` and the QP's reference forces: the new integral term
     (3,) into f_int_new (on four feet clipped f_int − ki·e_p·dt, else f_int·decay) and
-    f_ref (n, 3) = the support feet's f_ref4 rows + their share of it (f_z / Σf_z)."""
+    f_ref (n, 3) = the support feet's f_ref4 rows + their share of it (f_z / Σf_z). False for
+    arrays of other shapes."""
+    if not (_is_2(f_ref4, 4, 3) and _is_1(support, 4) and _is_1(e, 12) and _is_1(f_int, 3) and _is_1(f_int_new, 3)
+            and _is_1(ki, 3)):
+        return False
     n = 0
     for leg in range(4):
         if support[leg]:
             n += 1
+    if not _is_2(f_ref, n, 3):
+        return False
     if n == 4:
         for k in range(3):
             x = f_int[k] - ki[k] * e[k] * dt
@@ -283,12 +311,21 @@ def k_support_forces(f_ref4, support, e, f_int, f_int_new, ki, dt, f_int_max, de
             for k in range(3):
                 f_ref[i, k] = f_ref4[leg, k] + share * f_int_new[k]
             i += 1
+    return True
 
 
-@njit(types.void(_F8, _A2, _A2, _AB, _A1, _C2), cache=True, nogil=True)
+@njit(_B1(_F8, _A2, _A2, _AB, _A1, _C2), cache=True, nogil=True)
 def k_input_matrix(mass, JiRt, p_contact, support, p_com, B):  # type: ignore[no-untyped-def]
     """``input_matrix(mass, JiRt, p_contact[support] − p_com)`` into B (12, 3n):
-    B[v, i] = I/m, B[ω, i] = J⁻¹R_dᵀ[r_i]^."""
+    B[v, i] = I/m, B[ω, i] = J⁻¹R_dᵀ[r_i]^. False for arrays of other shapes."""
+    if not (_is_2(JiRt, 3, 3) and _is_2(p_contact, 4, 3) and _is_1(support, 4) and _is_1(p_com, 3)):
+        return False
+    n = 0
+    for leg in range(4):
+        if support[leg]:
+            n += 1
+    if not _is_2(B, 12, 3 * n):
+        return False
     B[:, :] = 0.0
     inv_m = 1.0 / mass
     zero_m = 0.0 / mass
@@ -313,13 +350,22 @@ def k_input_matrix(mass, JiRt, p_contact, support, p_com, B):  # type: ignore[no
             for b in range(3):
                 B[9 + a, c + b] = W[a, b]
         i += 1
+    return True
 
 
-@njit(types.void(_A2, _A2, _AB, _F8, _A1, _A1, _C2, _C2), cache=True, nogil=True)
+@njit(_B1(_A2, _A2, _AB, _F8, _A1, _A1, _C2, _C2), cache=True, nogil=True)
 def k_network_forces(f_ref, du, support, mu, f_lo, f_hi, f_world, delta_f):  # type: ignore[no-untyped-def]
     """A network tick's forces: f_try = f_ref + δu (the support feet's rows, (n, 3)) onto the
     friction pyramid and the normal bounds (``guard_forces``) into f_world (4, 3), and delta_f =
-    f_world − f_ref on the support rows, zero rows elsewhere."""
+    f_world − f_ref on the support rows, zero rows elsewhere. False for arrays of other shapes."""
+    if not (_is_1(support, 4) and _is_1(f_lo, 4) and _is_1(f_hi, 4) and _is_2(f_world, 4, 3) and _is_2(delta_f, 4, 3)):
+        return False
+    n = 0
+    for leg in range(4):
+        if support[leg]:
+            n += 1
+    if not (_is_2(f_ref, n, 3) and _is_2(du, n, 3)):
+        return False
     c = mu / math.sqrt(2.0)
     i = 0
     for leg in range(4):
@@ -340,15 +386,24 @@ def k_network_forces(f_ref, du, support, mu, f_lo, f_hi, f_world, delta_f):  # t
         for k in range(3):
             delta_f[leg, k] = f_world[leg, k] - f_ref[i, k]
         i += 1
+    return True
 
 
-@njit(types.void(_A2, _A2, _A3, _A1, _A1, _A1, _A1, _A1, _AB, _A1, _F8, _C1, _C1, _C1, _C1, _C1),
+@njit(_B1(_A2, _A2, _A3, _A1, _A1, _A1, _A1, _A1, _AB, _A1, _F8, _C1, _C1, _C1, _C1, _C1),
       cache=True, nogil=True)
 def k_stance_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_term, support, load, kd_stance,
                      p_des, v_des, kp, kd, t_ff):  # type: ignore[no-untyped-def]
     """The stance part of ``BalanceController._joint_command``: τ = −J_footᵀR_bᵀf + τ_bias, plus
     on loaded legs (support or load > 0) the feed-forward damping_ff·q̇ + friction_term
-    (= friction_ff·tanh(q̇/v_s), numpy's tanh); p_des = q, v_des = kp = 0, kd = kd_stance."""
+    (= friction_ff·tanh(q̇/v_s), numpy's tanh); p_des = q, v_des = kp = 0, kd = kd_stance. False
+    for arrays of other shapes."""
+    if not (_is_2(f_world, 4, 3) and _is_2(R, 3, 3) and J_feet.shape[0] == 4 and J_feet.shape[1] == 3
+            and J_feet.shape[2] == 3 and _is_1(support, 4) and _is_1(load, 4)):
+        return False
+    if not (_is_1(tau_bias, 12) and _is_1(q, 12) and _is_1(dq, 12) and _is_1(damping_ff, 12)
+            and _is_1(friction_term, 12) and _is_1(p_des, 12) and _is_1(v_des, 12) and _is_1(kp, 12)
+            and _is_1(kd, 12) and _is_1(t_ff, 12)):
+        return False
     fb = np.empty((4, 3))
     _matmul_into(f_world, R, fb)  # rows R_bᵀ f_i
     for leg in range(4):
@@ -365,23 +420,28 @@ def k_stance_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_t
             v_des[row] = 0.0
             kp[row] = 0.0
             kd[row] = kd_stance
+    return True
 
 
-@njit(_B1(_I8, _A1, _A1, _A1, _A3, _A1, _F8, _F8, _C1, _C1, _C1, _C1, _C1), cache=True, nogil=True)
-def k_swing_leg(leg, p_base, v_base, q, J_feet, tau_bias, swing_kp, swing_kd, p_des, v_des, kp, kd, t_ff):  # type: ignore[no-untyped-def]
-    """One swing leg of ``_joint_command``: joint PD on the IK of p_base [m] (guess: q), the
-    velocity J⁻¹v_base, the bias torques as t_ff; the measured angles and zero velocity when
-    there is no IK or J is singular. False (nothing written) for a non-finite input."""
+@njit(_B1(_I8, _I8, _A1, _A1, _A1, _A3, _A1, _F8, _F8, _C1, _C1, _C1, _C1, _C1), cache=True, nogil=True)
+def k_swing_leg(leg, ik_code, q_ik, v_base, q, J_feet, tau_bias, swing_kp, swing_kd, p_des, v_des, kp, kd, t_ff):  # type: ignore[no-untyped-def]
+    """One swing leg of ``_joint_command``: joint PD on the IK q_ik of its target (ik_code:
+    ``go2.kinematics.k_swing_ik``'s outcome), the velocity J⁻¹v_base, the bias torques as t_ff;
+    the measured angles and zero velocity when there is no IK or J is singular. False (nothing
+    written) for a non-finite velocity, Jacobian or measured angle (the numpy code decides).
+    The IK is the caller's: a kernel here calling one of go2.kinematics would keep a stale copy of
+    it in numba's disk cache after that module changed."""
+    if ik_code == IK_BAD_INPUT or not 0 <= leg < 4 or q.shape[0] != 12 or v_base.shape[0] != 3 or q_ik.shape[0] != 3:
+        return False
     r = 3 * leg
     for k in range(3):
-        if not (math.isfinite(p_base[k]) and math.isfinite(v_base[k]) and math.isfinite(q[r + k])):
+        if not (math.isfinite(v_base[k]) and math.isfinite(q[r + k])):
             return False
         for j in range(3):
             if not math.isfinite(J_feet[leg, k, j]):
                 return False
-    q_t = np.empty(3)
     v_t = np.zeros(3)
-    ok = _k_leg_ik(leg, p_base[0], p_base[1], p_base[2], q[r], q[r + 1], q[r + 2], q_t) == IK_OK
+    ok = ik_code == IK_OK
     if ok:
         J = np.ascontiguousarray(J_feet[leg])
         try:
@@ -389,7 +449,7 @@ def k_swing_leg(leg, p_base, v_base, q, J_feet, tau_bias, swing_kp, swing_kd, p_
         except Exception:  # singular (numpy's LinAlgError)
             ok = False
     for k in range(3):
-        p_des[r + k] = q_t[k] if ok else q[r + k]
+        p_des[r + k] = q_ik[k] if ok else q[r + k]
         v_des[r + k] = v_t[k] if ok else 0.0
         kp[r + k] = swing_kp
         kd[r + k] = swing_kd
@@ -397,20 +457,22 @@ def k_swing_leg(leg, p_base, v_base, q, J_feet, tau_bias, swing_kp, swing_kd, p_
     return True
 
 
-@njit(_B1(_A2, _A2, _A3, _A1, _A1, _A1, _A1, _A1, _AB, _A1, _F8, _F8, _F8, _I8, _A1, _A1, _I8, _A1, _A1,
-          _C1, _C1, _C1, _C1, _C1), cache=True, nogil=True)
+@njit(_B1(_A2, _A2, _A3, _A1, _A1, _A1, _A1, _A1, _AB, _A1, _F8, _F8, _F8, _I8, _I8, _A1, _A1, _I8, _I8, _A1,
+          _A1, _C1, _C1, _C1, _C1, _C1), cache=True, nogil=True)
 def k_joint_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_term, support, load, kd_stance,
-                    swing_kp, swing_kd, leg_a, p_a, v_a, leg_b, p_b, v_b, p_des, v_des, kp, kd, t_ff):  # type: ignore[no-untyped-def]
+                    swing_kp, swing_kd, leg_a, ik_a, q_a, v_a, leg_b, ik_b, q_b, v_b, p_des, v_des, kp, kd,
+                    t_ff):  # type: ignore[no-untyped-def]
     """:func:`k_stance_command` and then :func:`k_swing_leg` for up to two swing legs (leg_a,
-    leg_b; −1: none) in one call; False where a swing leg has a non-finite input (the outputs are
-    then incomplete)."""
-    k_stance_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_term, support, load, kd_stance,
-                     p_des, v_des, kp, kd, t_ff)
-    if leg_a >= 0 and not k_swing_leg(leg_a, p_a, v_a, q, J_feet, tau_bias, swing_kp, swing_kd, p_des, v_des, kp,
-                                      kd, t_ff):
+    leg_b; −1: none; ik_*, q_*: their IK outcome and angles) in one call; False where a swing leg
+    has a non-finite input (the outputs are then incomplete)."""
+    if not k_stance_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_term, support, load,
+                            kd_stance, p_des, v_des, kp, kd, t_ff):
         return False
-    if leg_b >= 0 and not k_swing_leg(leg_b, p_b, v_b, q, J_feet, tau_bias, swing_kp, swing_kd, p_des, v_des, kp,
-                                      kd, t_ff):
+    if leg_a >= 0 and not k_swing_leg(leg_a, ik_a, q_a, v_a, q, J_feet, tau_bias, swing_kp, swing_kd, p_des,
+                                      v_des, kp, kd, t_ff):
+        return False
+    if leg_b >= 0 and not k_swing_leg(leg_b, ik_b, q_b, v_b, q, J_feet, tau_bias, swing_kp, swing_kd, p_des,
+                                      v_des, kp, kd, t_ff):
         return False
     return True
 
@@ -418,11 +480,14 @@ def k_joint_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_te
 _I1 = types.Array(types.int64, 1, "C", readonly=True)
 
 
-@njit(types.void(_C1, _C1, _I8, _I8, _I1, _I1, _A1, _A1, _A1, _A1, _A1, _A1), cache=True, nogil=True)
+@njit(_B1(_C1, _C1, _I8, _I8, _I1, _I1, _A1, _A1, _A1, _A1, _A1, _A1), cache=True, nogil=True)
 def k_model_state_in(qpos, qvel, qpos_base, dof_base, qpos_adr, dof_adr, p_base, quat, v_base, w_base, q, dq):  # type: ignore[no-untyped-def]
     """``RobotModel.update``'s writes into its MjData: the free joint's position, quaternion,
     linear (world) and angular (body) velocity, and the 12 leg joints' angles and rates at
-    their qpos/qvel addresses."""
+    their qpos/qvel addresses. False (nothing written) for arrays of other sizes."""
+    if not (_is_1(p_base, 3) and _is_1(quat, 4) and _is_1(v_base, 3) and _is_1(w_base, 3) and _is_1(q, 12)
+            and _is_1(dq, 12)):
+        return False
     for k in range(3):
         qpos[qpos_base + k] = p_base[k]
         qvel[dof_base + k] = v_base[k]
@@ -432,6 +497,7 @@ def k_model_state_in(qpos, qvel, qpos_base, dof_base, qpos_adr, dof_adr, p_base,
     for j in range(12):
         qpos[qpos_adr[j]] = q[j]
         qvel[dof_adr[j]] = dq[j]
+    return True
 
 
 @njit(types.void(_C2, _I8, _I8, _C1, _C1, _A2, _C2, _C1, _I1, _C1, _C1,

@@ -152,8 +152,9 @@ def _k_wrap(angle, lo, hi, guess):  # type: ignore[no-untyped-def]
     return best
 
 
-#: :func:`_k_leg_ik`'s outcomes: the solution, or why there is none (leg_ik's error messages).
-IK_OK, IK_NOT_FINITE, IK_NEAR_AXIS, IK_OUT_OF_REACH, IK_OUT_OF_RANGE = 0, 1, 2, 3, 4
+#: :func:`_k_leg_ik`'s outcomes: the solution, or why there is none (leg_ik's error messages);
+#: IK_BAD_INPUT: :func:`k_swing_ik` was given a leg outside 0..3 or arrays of other sizes.
+IK_OK, IK_NOT_FINITE, IK_NEAR_AXIS, IK_OUT_OF_REACH, IK_OUT_OF_RANGE, IK_BAD_INPUT = 0, 1, 2, 3, 4, 5
 
 
 @njit(types.int64(types.int64, types.float64, types.float64, types.float64, types.float64, types.float64,
@@ -215,6 +216,19 @@ def _k_leg_ik(leg, px, py, pz, g0, g1, g2, out):  # type: ignore[no-untyped-def]
         return IK_OUT_OF_RANGE
     out[0], out[1], out[2] = b0, b1, b2
     return IK_OK
+
+
+@njit(types.int64(types.int64, types.Array(types.float64, 1, "A", readonly=True),
+                  types.Array(types.float64, 1, "A", readonly=True), types.float64[::1]), cache=True, nogil=True)
+def k_swing_ik(leg, p_foot_base, q, out):  # type: ignore[no-untyped-def]
+    """:func:`_k_leg_ik` of a swing leg from arrays: target p_foot_base (3,) [m, base frame], the
+    12 measured angles q as the guess (the leg's three), the angles into ``out`` (3,); the IK_*
+    code. (A kernel of this module: numba's disk cache would not see a change of the IK in a
+    kernel of another module that called it.)"""
+    if not 0 <= leg < 4 or q.shape[0] != 12 or p_foot_base.shape[0] != 3:
+        return IK_BAD_INPUT
+    r = 3 * leg
+    return _k_leg_ik(leg, p_foot_base[0], p_foot_base[1], p_foot_base[2], q[r], q[r + 1], q[r + 2], out)
 
 
 #: The last evaluation of the four legs: (q bytes, positions, Jacobians), both read-only. One
@@ -392,6 +406,7 @@ def _leg_ik_reference(leg: int, p_foot_base: np.ndarray, q_guess: np.ndarray | N
 
 
 __all__ = [
+    "IK_BAD_INPUT",
     "IK_NEAR_AXIS",
     "IK_NOT_FINITE",
     "IK_OK",
@@ -404,5 +419,6 @@ __all__ = [
     "foot_jacobian_base",
     "foot_position_base",
     "ik_error",
+    "k_swing_ik",
     "leg_ik",
 ]

@@ -311,3 +311,38 @@ def test_inside_box_equals_numpy() -> None:
         assert _k_inside_box(e, SAFETY_BOX) == want and (outside_box(e) == "") == want, k
         n_out += not want
     assert 500 < n_out < 4500
+
+
+def test_kernels_refuse_other_shapes() -> None:
+    """numba does not check indices: each kernel checks its arrays' shapes and declines, so the
+    numpy code decides (and raises where it would)."""
+    z = np.zeros
+    assert not tk.k_reference_error(z(2), 0.0, 0.0, -1, -1, 0.5, z((3, 3)), 0.3, 0.0, z(3), z(3), np.eye(3), z(3),
+                                    z(3), z(3), z((3, 3)), z(12))
+    assert not tk.k_reference_error(z(2), 0.0, 0.0, 5, 1, 0.5, z((4, 3)), 0.3, 0.0, z(3), z(3), np.eye(3), z(3),
+                                    z(3), z(3), z((3, 3)), z(12))
+    ones = np.ones(4, dtype=bool)
+    assert tk.k_reference_forces(15.0, GRAVITY, z(3), z((3, 3)), ones, np.ones(4), z((4, 3)),
+                                 np.zeros(4, dtype=bool)) == tk.USE_NUMPY
+    assert not tk.k_support_forces(z((4, 3)), ones, z(12), z(3), z(3), z(3), 0.002, 15.0, 0.99, z((3, 3)))
+    assert not tk.k_input_matrix(15.0, np.eye(3), z((4, 3)), ones, z(3), z((12, 6)))
+    assert not tk.k_network_forces(z((3, 3)), z((2, 3)), support_mask("lfrh"), 0.6, z(4), z(4), z((4, 3)), z((4, 3)))
+    out12 = [z(12) for _ in range(5)]
+    assert not tk.k_stance_command(z((4, 3)), np.eye(3), z((4, 3, 3)), z(12), z(11), z(12), z(12), z(12), ones,
+                                   np.ones(4), 0.5, *out12)
+    assert not tk.k_swing_leg(4, 0, z(3), z(3), z(12), z((4, 3, 3)), z(12), 60.0, 2.0, *out12)
+
+
+def test_tick_with_inputs_the_kernels_do_not_take(rm: RobotModel) -> None:
+    """A plan with float32 arrays (no kernel takes them) ticks through the numpy code, to the
+    same command up to float32's rounding of its inputs."""
+    rng = np.random.default_rng(12)
+    ms, body, q, dq = _random_model(rm, rng)
+    plan = _random_plan(np.random.default_rng(3), ms)
+    a, b = BalanceController(BalanceConfig(), rm), BalanceController(BalanceConfig(), rm)
+    jc_a, out_a = a.tick(plan, ms, body, q, dq)
+    odd = replace(plan, com_anchor_xy=plan.com_anchor_xy.astype(np.float32), load=plan.load.astype(np.float32))
+    jc_b, out_b = b.tick(odd, ms, body, q, dq)
+    assert out_a.source == out_b.source == "qp"
+    for name in ("p_des", "v_des", "kp", "kd", "t_ff"):
+        assert np.allclose(getattr(jc_a, name), getattr(jc_b, name), rtol=0, atol=1e-3), name
