@@ -65,6 +65,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from controller import tick_kernels as tk
+from controller.frozen import new_frozen
 from controller.schedule import (
     TWO_LEG_MODE,
     Mode,
@@ -756,70 +758,122 @@ def swing_point(cfg: GaitConfig, s: GaitState, leg: int, dt: float) -> tuple[np.
     return np.array([tx - 0.0, ty - 0.0, bz - depth]), v
 
 
-def plan(cfg: GaitConfig, s: GaitState, ev: ScheduleEvents) -> PhasePlan:
-    """This tick's plan (what the teacher consumes) from the (advanced) state and the events."""
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+_ALL_FEET = _readonly(np.ones(N_LEGS, dtype=bool))
+_FULL_LOAD = _readonly(np.ones(N_LEGS))
+
+#: The last plan's state and its state-only parts ``[cfg, state, parts]`` (:func:`_plan_parts`).
+_PARTS_MEMO: list = [None, None, None]
+
+
+def _plan_parts(cfg: GaitConfig, s: GaitState) -> tuple:
+    """What a plan takes from its gait state alone, built once per state (a state changes only
+    at a transition, a landing or a filter update): (mode, plan_pair, support, load or None where
+    it moves with time, anchor or None, line_legs, line_frac); the arrays shared read-only."""
+    memo = _PARTS_MEMO
+    if memo[1] is s and memo[0] is cfg:
+        return memo[2]
     sc = cfg.schedule
-    t = float(ev.t)
-    dt = t - s.t0
     ph = s.phase
-    support = np.ones(N_LEGS, dtype=bool)
-    load = np.ones(N_LEGS)
-    anchor = s.com_anchor_xy if s.com_anchor_xy is not None else np.array(ev.p_com_xy[:2])
-    blend = blend_rate = 0.0
-    line_legs = None
-    line_frac = 0.5
-    swing: tuple[SwingTarget, ...] = ()
-    payload_window = False
     pair = s.step.pair if s.step is not None else None
+    line_frac = s.step.line_frac if s.step is not None else 0.5
+    anchor = None if s.com_anchor_xy is None else _readonly(np.array(s.com_anchor_xy, dtype=float))
+    support: np.ndarray = _ALL_FEET
+    load: np.ndarray | None = _FULL_LOAD
+    line_legs = None
     plan_pair = None
-    if s.step is not None:
-        line_frac = s.step.line_frac
     if ph in (Phase.STAND_UP, Phase.FAULT):
         mode = Mode.STAND
     elif ph in (Phase.SETTLE, Phase.DONE):
         mode = Mode.FOUR_LEG
-        if s.reload is not None and dt < sc.reload_s:
-            support = ~s.reload
-            l0 = sc.touchdown_load
-            load[s.reload] = l0 + (1.0 - l0) * smoothstep(dt / sc.reload_s)
-        payload_window = dt >= max(sc.payload_wait_s, sc.reload_s if s.reload is not None else 0.0)
     elif ph in (Phase.SHIFT, Phase.UNLOAD):
         assert pair is not None
         mode = Mode.FOUR_LEG
         plan_pair = pair
         line_legs = support_legs(pair)
-        if ph == Phase.SHIFT:
-            blend = smoothstep(dt / sc.shift_s)
-            blend_rate = smoothstep_rate(dt / sc.shift_s) / sc.shift_s
-        else:
-            blend = 1.0
-            support = support_mask(pair)
-            load[~support] = 1.0 - smoothstep(dt / sc.unload_s)
+        if ph == Phase.UNLOAD:
+            support, load = _readonly(support_mask(pair)), None
     else:
         assert ph in (Phase.LIFT, Phase.HOLD, Phase.LOWER) and s.step is not None and pair is not None
         mode = TWO_LEG_MODE[pair]
         plan_pair = pair
-        support = support_mask(pair)
+        support = _readonly(support_mask(pair))
+        load = np.ones(N_LEGS)
         load[~support] = 0.0
         if ph == Phase.LOWER and s.landed is not None:
             load[s.landed & ~support] = sc.touchdown_load
+        _readonly(load)
         line_legs = support_legs(pair)
+    parts = (mode, plan_pair, support, load, anchor, line_legs, line_frac)
+    memo[:] = [cfg, s, parts]
+    return parts
+
+
+def _swing_target(leg: int, p_w: np.ndarray, v_w: np.ndarray, ev: ScheduleEvents) -> SwingTarget:
+    """A swing foot's world target as the plan's base-frame one (compiled ``ev.to_base``)."""
+    p_b, v_b = np.empty(3), np.empty(3)
+    try:
+        done = tk.k_world_to_base(ev.R_world_base, ev.p_base_world, p_w, v_w, p_b, v_b)
+    except TypeError:  # an input of another dtype than the kernel's
+        done = False
+    if not done:
+        return SwingTarget(leg, ev.to_base(p_w), ev.R_world_base.T @ v_w)
+    return new_frozen(SwingTarget, leg=leg, p_base=p_b, v_base=v_b)
+
+
+def plan(cfg: GaitConfig, s: GaitState, ev: ScheduleEvents) -> PhasePlan:
+    """This tick's plan (what the teacher consumes) from the (advanced) state and the events.
+
+    The parts that depend on the state alone are built once per state (:func:`_plan_parts`) and
+    shared read-only by its ticks' plans; each tick adds what moves with time."""
+    sc = cfg.schedule
+    t = float(ev.t)
+    dt = t - s.t0
+    ph = s.phase
+    mode, plan_pair, support, load, anchor, line_legs, line_frac = _plan_parts(cfg, s)
+    if anchor is None:
+        anchor = np.array(ev.p_com_xy[:2], dtype=float)
+    blend = blend_rate = 0.0
+    swing: tuple[SwingTarget, ...] = ()
+    payload_window = False
+    if ph in (Phase.SETTLE, Phase.DONE):
+        if s.reload is not None and dt < sc.reload_s:
+            support = ~s.reload
+            load = np.ones(N_LEGS)
+            l0 = sc.touchdown_load
+            load[s.reload] = l0 + (1.0 - l0) * smoothstep(dt / sc.reload_s)
+        payload_window = dt >= max(sc.payload_wait_s, sc.reload_s if s.reload is not None else 0.0)
+    elif ph == Phase.SHIFT:
+        blend = smoothstep(dt / sc.shift_s)
+        blend_rate = smoothstep_rate(dt / sc.shift_s) / sc.shift_s
+    elif ph == Phase.UNLOAD:
+        blend = 1.0
+        load = np.ones(N_LEGS)
+        load[~support] = 1.0 - smoothstep(dt / sc.unload_s)
+    elif ph in (Phase.LIFT, Phase.HOLD, Phase.LOWER):
+        assert s.step is not None
         blend = 1.0
         out = []
         for leg in s.step.legs:
             if ph == Phase.LOWER and s.landed is not None and s.landed[leg]:
                 continue
             p_w, v_w = swing_point(cfg, s, leg, dt)
-            out.append(SwingTarget(leg, ev.to_base(p_w), ev.R_world_base.T @ v_w))
+            out.append(_swing_target(leg, p_w, v_w, ev))
         swing = tuple(out)
-    return PhasePlan(
+    assert load is not None
+    return new_frozen(
+        PhasePlan,
         phase=ph,
         mode=mode,
         pair=plan_pair,
         t_phase=dt,
         support=support,
         load=load,
-        com_anchor_xy=np.asarray(anchor, dtype=float),
+        com_anchor_xy=anchor,
         com_blend=blend,
         com_blend_rate=blend_rate,
         line_legs=line_legs,

@@ -8,9 +8,9 @@ results are those of that code bit for bit on this project's machines (tests/tes
 compares each kernel with its numpy reference). Where numpy's arithmetic depends on its
 libraries, the kernels follow it:
 
-* a small matrix product (numpy's ``matmul`` on 3×3, 4×3, 3×4 operands) is, per value, a
-  chain of fused multiply-adds in index order (``fma``, below), as numpy computes it on a CPU
-  with FMA;
+* a small matrix product (numpy's ``matmul`` on 3×3, 4×3, 3×4 operands, and its 3×3
+  transposed matrix times a vector) is, per value, a chain of fused multiply-adds in index
+  order from +0 (``fma``, below), as numpy computes it on a CPU with FMA;
 * a matrix-vector product and a dot product go to BLAS (numba's ``np.dot``: gemv/ddot, whose
   values equal numpy's on these sizes), a 3×3 solve to LAPACK's gesv (numba's
   ``np.linalg.solve``, the routine :mod:`go2.gesv` calls);
@@ -60,14 +60,14 @@ def fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]
 
 @njit(nogil=True)
 def _matmul_into(A, B, out):  # type: ignore[no-untyped-def]
-    """out = A @ B for small matrices, numpy's value for each element: A[i,0]·B[0,j], then one
-    fma per further term in index order."""
+    """out = A @ B for small matrices, numpy's value for each element: from +0, one fma per term
+    in index order (so an all-zero sum is +0, as numpy's)."""
     n, k = A.shape
     m = B.shape[1]
     for i in range(n):
         for j in range(m):
-            s = A[i, 0] * B[0, j]
-            for t in range(1, k):
+            s = 0.0
+            for t in range(k):
                 s = fma(A[i, t], B[t, j], s)
             out[i, j] = s
 
@@ -79,8 +79,8 @@ def _matmul_tn_into(A, B, out):  # type: ignore[no-untyped-def]
     m = B.shape[1]
     for i in range(n):
         for j in range(m):
-            s = A[0, i] * B[0, j]
-            for t in range(1, k):
+            s = 0.0
+            for t in range(k):
                 s = fma(A[t, i], B[t, j], s)
             out[i, j] = s
 
@@ -153,10 +153,10 @@ def _vertical_forces(weight, p_com, p_contact, mask, fz):  # type: ignore[no-unt
         r[i, 1] = p_contact[idx[i], 1] - p_com[1]
     if n == 2:
         d0, d1 = r[1, 0] - r[0, 0], r[1, 1] - r[0, 1]
-        dd = fma(d1, d1, d0 * d0)  # numpy's dot of two 2-vectors
+        dd = fma(d1, d1, fma(d0, d0, 0.0))  # numpy's dot of two 2-vectors
         if dd < 1e-12:
             return NO_REFERENCE
-        s = fma(-r[0, 1], d1, -r[0, 0] * d0) / dd
+        s = fma(-r[0, 1], d1, fma(-r[0, 0], d0, 0.0)) / dd
         fz[0] = (1.0 - s) * weight
         fz[1] = s * weight
     else:
@@ -168,8 +168,8 @@ def _vertical_forces(weight, p_com, p_contact, mask, fz):  # type: ignore[no-unt
         G = np.empty((3, 3))
         for i in range(3):
             for j in range(3):
-                s = M[i, 0] * M[j, 0]
-                for t in range(1, n):
+                s = 0.0
+                for t in range(n):
                     s = fma(M[i, t], M[j, t], s)
                 G[i, j] = s  # M @ M.T
         g00, g01, g02 = G[0, 0], G[0, 1], G[0, 2]
@@ -409,7 +409,7 @@ def k_stance_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_t
     for leg in range(4):
         loaded = support[leg] or load[leg] > 0.0
         for j in range(3):
-            s = fb[leg, 0] * J_feet[leg, 0, j]
+            s = fma(fb[leg, 0], J_feet[leg, 0, j], 0.0)
             s = fma(fb[leg, 1], J_feet[leg, 1, j], s)
             s = fma(fb[leg, 2], J_feet[leg, 2, j], s)
             row = 3 * leg + j
@@ -477,6 +477,21 @@ def k_joint_command(f_world, R, J_feet, tau_bias, q, dq, damping_ff, friction_te
     return True
 
 
+@njit(_B1(_A2, _A1, _A1, _A1, _C1, _C1), cache=True, nogil=True)
+def k_world_to_base(R, p_base, p_world, v_world, p_out, v_out):  # type: ignore[no-untyped-def]
+    """A world point and velocity in the base frame: ``ScheduleEvents.to_base(p_world)`` =
+    Rᵀ(p_world − p_base) and Rᵀv_world (numpy's values: per value one fma chain in index order,
+    as its matrix-vector product with a transposed 3×3). False for arrays of other shapes."""
+    if not (_is_2(R, 3, 3) and _is_1(p_base, 3) and _is_1(p_world, 3) and _is_1(v_world, 3) and _is_1(p_out, 3)
+            and _is_1(v_out, 3)):
+        return False
+    d0, d1, d2 = p_world[0] - p_base[0], p_world[1] - p_base[1], p_world[2] - p_base[2]
+    for i in range(3):
+        p_out[i] = fma(R[2, i], d2, fma(R[1, i], d1, fma(R[0, i], d0, 0.0)))
+        v_out[i] = fma(R[2, i], v_world[2], fma(R[1, i], v_world[1], fma(R[0, i], v_world[0], 0.0)))
+    return True
+
+
 _I1 = types.Array(types.int64, 1, "C", readonly=True)
 
 
@@ -527,7 +542,7 @@ def k_model_state_out(cinert, body0, body1, xmat_base, xpos_base, p_feet_base, c
         v_com[a] = subtree_linvel[a]
     for leg in range(4):
         for j in range(3):
-            s = p_feet_base[leg, 0] * R[j, 0]  # (p_feet_base @ R.T)[leg, j]
+            s = fma(p_feet_base[leg, 0], R[j, 0], 0.0)  # (p_feet_base @ R.T)[leg, j]
             s = fma(p_feet_base[leg, 1], R[j, 1], s)
             s = fma(p_feet_base[leg, 2], R[j, 2], s)
             p_feet_world[leg, j] = p_base[j] + s
@@ -549,6 +564,7 @@ __all__ = [
     "k_reference_error",
     "k_reference_forces",
     "k_stance_command",
+    "k_world_to_base",
     "k_support_forces",
     "k_swing_leg",
 ]

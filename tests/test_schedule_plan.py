@@ -141,3 +141,101 @@ def test_shared_plan_arrays_are_read_only() -> None:
             a[0] = a[0]
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.t_phase = 1.0  # type: ignore[misc]
+
+
+# ---- the gait over footholds -------------------------------------------------------------------
+
+
+def _gait_plan_reference(cfg, s, ev: ScheduleEvents) -> PhasePlan:  # type: ignore[no-untyped-def]
+    """``gait.plan`` as it was: everything built every tick."""
+    from controller.gait import swing_point
+
+    sc = cfg.schedule
+    t = float(ev.t)
+    dt = t - s.t0
+    ph = s.phase
+    support = np.ones(N_LEGS, dtype=bool)
+    load = np.ones(N_LEGS)
+    anchor = s.com_anchor_xy if s.com_anchor_xy is not None else np.array(ev.p_com_xy[:2])
+    blend = blend_rate = 0.0
+    line_legs = None
+    line_frac = 0.5
+    swing: tuple[SwingTarget, ...] = ()
+    payload_window = False
+    pair = s.step.pair if s.step is not None else None
+    plan_pair = None
+    if s.step is not None:
+        line_frac = s.step.line_frac
+    if ph in (Phase.STAND_UP, Phase.FAULT):
+        mode = Mode.STAND
+    elif ph in (Phase.SETTLE, Phase.DONE):
+        mode = Mode.FOUR_LEG
+        if s.reload is not None and dt < sc.reload_s:
+            support = ~s.reload
+            l0 = sc.touchdown_load
+            load[s.reload] = l0 + (1.0 - l0) * smoothstep(dt / sc.reload_s)
+        payload_window = dt >= max(sc.payload_wait_s, sc.reload_s if s.reload is not None else 0.0)
+    elif ph in (Phase.SHIFT, Phase.UNLOAD):
+        mode = Mode.FOUR_LEG
+        plan_pair = pair
+        line_legs = support_legs(pair)
+        if ph == Phase.SHIFT:
+            blend = smoothstep(dt / sc.shift_s)
+            blend_rate = smoothstep_rate(dt / sc.shift_s) / sc.shift_s
+        else:
+            blend = 1.0
+            support = support_mask(pair)
+            load[~support] = 1.0 - smoothstep(dt / sc.unload_s)
+    else:
+        mode = TWO_LEG_MODE[pair]
+        plan_pair = pair
+        support = support_mask(pair)
+        load[~support] = 0.0
+        if ph == Phase.LOWER and s.landed is not None:
+            load[s.landed & ~support] = sc.touchdown_load
+        line_legs = support_legs(pair)
+        blend = 1.0
+        out = []
+        for leg in s.step.legs:
+            if ph == Phase.LOWER and s.landed is not None and s.landed[leg]:
+                continue
+            p_w, v_w = swing_point(cfg, s, leg, dt)
+            out.append(SwingTarget(leg, ev.to_base(p_w), ev.R_world_base.T @ v_w))
+        swing = tuple(out)
+    return PhasePlan(
+        phase=ph, mode=mode, pair=plan_pair, t_phase=dt, support=support, load=load,
+        com_anchor_xy=np.asarray(anchor, dtype=float), com_blend=blend, com_blend_rate=blend_rate,
+        line_legs=line_legs, line_frac=line_frac, swing=swing, payload_window=payload_window,
+    )
+
+
+def test_gait_plan_equals_the_per_tick_plan_over_a_walk() -> None:
+    """Steps over pegs with an ideal robot (tests/test_gait.py's), its base pose perturbed each
+    tick: the plan built from shared parts equals the former one bit for bit."""
+    from test_gait import IdealRobot, _fast_cfg, _pegs, _visible
+
+    from controller import gait
+    from go2.scenario import load_scenario
+
+    sc = load_scenario("pegs")
+    cfg = _fast_cfg()
+    pegs = _pegs(sc)
+    robot = IdealRobot(pegs)
+    rng = np.random.default_rng(1)
+    s = gait.initial_state(0.0)
+    t = 0.0
+    seen = set()
+    while t < 9.0:
+        ev = robot.events(t)
+        ev = dataclasses.replace(ev, R_world_base=np.eye(3) + 0.01 * rng.normal(size=(3, 3)),
+                                 p_base_world=ev.p_base_world + rng.normal(0.0, 1e-3, 3))
+        s = gait.advance(cfg, s, ev, _visible(pegs, t))
+        got = gait.plan(cfg, s, ev)
+        assert _same_plan(got, _gait_plan_reference(cfg, s, ev)), (t, s.phase)
+        assert _same_plan(gait.plan(cfg, s, ev), got), (t, s.phase)
+        seen.add(s.phase)
+        robot.apply(dataclasses.replace(got, swing=tuple(
+            SwingTarget(sw.leg, ev.R_world_base @ sw.p_base + ev.p_base_world - robot.base, sw.v_base)
+            for sw in got.swing)), _visible(pegs, t))
+        t = round(t + 0.002, 6)
+    assert seen >= {Phase.SETTLE, Phase.SHIFT, Phase.UNLOAD, Phase.LIFT, Phase.HOLD, Phase.LOWER}, seen
