@@ -59,7 +59,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from controller import tick_kernels as tk
 from controller.force_qp import ForceQP, ForceQPConfig, QPResult
+from controller.frozen import new_frozen
 from controller.robot_model import ModelState, RobotModel, stance_torques
 from controller.schedule import PhasePlan
 from controller.selector import (
@@ -74,8 +76,6 @@ from controller.selector import (
 )
 from controller.so3 import hat, yaw_rot
 from controller.stand import JointCommand
-from controller import tick_kernels as tk
-from controller.frozen import new_frozen
 from controller.vbl import (
     Q_DIAG_DEFAULT,
     Reference,

@@ -317,7 +317,8 @@ class ForceQP:
         if delta_f_prev is None:
             prev = self._zero_x
         else:
-            prev = delta_f_prev.reshape(_N_X) if isinstance(delta_f_prev, np.ndarray) else np.reshape(delta_f_prev, _N_X)
+            prev = (delta_f_prev.reshape(_N_X) if isinstance(delta_f_prev, np.ndarray)
+                    else np.reshape(delta_f_prev, _N_X))
         f_ref = self._f_ref_all
         try:  # the every-tick case: float64 arrays in C order, as the teacher passes them
             _k_qp_vectors(g, prev, f_ref_stance, stance_b, c, 2.0 * cfg.smoothing, cfg.f_min, cfg.f_max, _INF,

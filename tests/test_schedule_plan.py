@@ -115,9 +115,10 @@ def test_plan_equals_the_per_tick_plan_through_every_phase() -> None:
     seen = set()
     while t < 16.0:
         R = np.eye(3) + 0.01 * rng.normal(size=(3, 3))
-        ev = ScheduleEvents(t=t, p_com_xy=rng.normal(0.0, 0.01, 2), p_contact_world=FEET + rng.normal(0.0, 1e-3, (4, 3)),
-                            p_feet_base=FEET_BASE + np.array([0.0, 0.0, 0.022]), p_base_world=np.array([0.0, 0.0, 0.27]),
-                            R_world_base=R, foot_force_n=force)
+        ev = ScheduleEvents(t=t, p_com_xy=rng.normal(0.0, 0.01, 2),
+                            p_contact_world=FEET + rng.normal(0.0, 1e-3, (4, 3)),
+                            p_feet_base=FEET_BASE + np.array([0.0, 0.0, 0.022]),
+                            p_base_world=np.array([0.0, 0.0, 0.27]), R_world_base=R, foot_force_n=force)
         s = advance(cfg, s, ev)
         got = sched.plan(cfg, s, ev)
         again = sched.plan(cfg, s, ev)  # the shared parts, a second time

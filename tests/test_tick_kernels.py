@@ -34,7 +34,8 @@ RTOL = 1e-12
 
 def _close(a: np.ndarray, b: np.ndarray, scale: float = 1.0) -> bool:
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= RTOL * max(scale, float(np.max(np.abs(b), initial=0.0)))))
+    tol = RTOL * max(scale, float(np.max(np.abs(b), initial=0.0)))
+    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= tol))
 
 
 @pytest.fixture(scope="module")
