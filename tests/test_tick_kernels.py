@@ -347,3 +347,33 @@ def test_tick_with_inputs_the_kernels_do_not_take(rm: RobotModel) -> None:
     assert out_a.source == out_b.source == "qp"
     for name in ("p_des", "v_des", "kp", "kd", "t_ff"):
         assert np.allclose(getattr(jc_a, name), getattr(jc_b, name), rtol=0, atol=1e-3), name
+
+
+def _dispatchers() -> dict[str, object]:
+    import controller.force_qp
+    import controller.selector
+    import go2.kinematics
+    from numba.core.registry import CPUDispatcher
+
+    out = {}
+    for mod in (tk, controller.force_qp, controller.selector, go2.kinematics):
+        for name, obj in vars(mod).items():
+            if isinstance(obj, CPUDispatcher):
+                out[f"{mod.__name__}.{name}"] = obj
+    return out
+
+
+def test_kernels_compile_at_import_never_in_a_tick(rm: RobotModel) -> None:
+    """The kernels the tick calls from Python carry explicit signatures (compiled, or loaded from
+    numba's disk cache, at import); a run of ticks compiles nothing."""
+    ds = _dispatchers()
+    called = [d for name, d in ds.items() if name.split(".")[-1].startswith(("k_", "_k_"))]
+    assert len(called) >= 15 and all(d.signatures for d in called)
+    before = {name: len(d.signatures) for name, d in ds.items()}
+    rng = np.random.default_rng(13)
+    teacher = BalanceController(BalanceConfig(), rm)
+    for k in range(40):
+        ms, body, q, dq = _random_model(rm, rng)
+        teacher.tick(_random_plan(rng, ms), ms, body, q, dq)
+        teacher.after_command()
+    assert {name: len(d.signatures) for name, d in ds.items()} == before
