@@ -1,7 +1,9 @@
-"""Compiled kernels of the force-controlled tick (:mod:`controller.balance`, :mod:`controller.robot_model`).
+"""Compiled kernels of the force-controlled tick (:mod:`controller.balance`, :mod:`controller.robot_model`,
+the gait's swing targets).
 
 The teacher's per-tick maths from the error state to the joint command works on 3- to 12-element
-arrays, where numpy spends its time dispatching, not computing. These numba kernels (cached on
+arrays, where numpy spends its time dispatching, not computing (issue 19: ~0.35 ms of a teacher
+tick before, ~0.08 ms now in the lockstep replays). These numba kernels (cached on
 disk, compiled at import: explicit signatures) do the same arithmetic value for value: each
 value the same chain of IEEE operations as the numpy code they replace (no fast-math), so the
 results are those of that code bit for bit on this project's machines (tests/test_tick_kernels.py
@@ -11,14 +13,17 @@ libraries, the kernels follow it:
 * a small matrix product (numpy's ``matmul`` on 3×3, 4×3, 3×4 operands, and its 3×3
   transposed matrix times a vector) is, per value, a chain of fused multiply-adds in index
   order from +0 (``fma``, below), as numpy computes it on a CPU with FMA;
-* a matrix-vector product and a dot product go to BLAS (numba's ``np.dot``: gemv/ddot, whose
-  values equal numpy's on these sizes), a 3×3 solve to LAPACK's gesv (numba's
-  ``np.linalg.solve``, the routine :mod:`go2.gesv` calls);
+* a dot product of two 2-vectors is an fma chain from +0 (numpy's ddot there); the minimum-norm
+  split's 4×3 matrix-vector product goes to BLAS (numba's ``np.dot``, whose values equal numpy's
+  on this size), a 3×3 solve to LAPACK's gesv (numba's ``np.linalg.solve``, the routine
+  :mod:`go2.gesv` calls);
 * ``np.tanh`` (numpy's own SIMD code, not libm's) and the 12×12 products of the QP stay in numpy,
   outside the kernels; Python's ``math`` functions are libm's, as are numba's.
 
 Inputs that the numpy code would turn into an error or a NaN (non-finite values, a degenerate
-support) are not handled here: a kernel returns a status and the caller runs the numpy code.
+support, arrays of other shapes: numba checks no index) are not handled here: a kernel returns a
+status and the caller runs the numpy code. The kernels call no kernel of another module (numba's
+disk cache would keep a stale copy of it after that module changed).
 """
 
 from __future__ import annotations
@@ -564,7 +569,7 @@ __all__ = [
     "k_reference_error",
     "k_reference_forces",
     "k_stance_command",
-    "k_world_to_base",
     "k_support_forces",
     "k_swing_leg",
+    "k_world_to_base",
 ]
