@@ -26,6 +26,7 @@ import osqp
 import scipy.sparse as sp
 from numba import njit, types
 
+from controller.frozen import new_frozen
 from controller.vbl import VblError
 from go2.constants import F_MAX, F_MIN, MU_DEFAULT, N_E, N_LEGS
 
@@ -43,7 +44,8 @@ class ForceQPError(VblError):
 @dataclass(frozen=True)
 class ForceQPConfig:
     """mu: friction coefficient; f_min, f_max: normal force bounds [N]; r_weight: R = r·I [1/N²·…];
-    smoothing: S = s·I on δu − δu_prev; max_iter, eps_abs, eps_rel: OSQP settings."""
+    smoothing: S = s·I on δu − δu_prev; max_iter, eps_abs, eps_rel, check_termination (ADMM
+    iterations between OSQP's convergence checks; its default): OSQP settings."""
 
     mu: float = MU_DEFAULT
     f_min: float = F_MIN
@@ -53,6 +55,7 @@ class ForceQPConfig:
     max_iter: int = 4000
     eps_abs: float = 1e-6
     eps_rel: float = 1e-6
+    check_termination: int = 25
 
     def __post_init__(self) -> None:
         if not self.mu > 0.0:
@@ -67,6 +70,8 @@ class ForceQPConfig:
             raise ForceQPError(f"smoothing: {self.smoothing} is not allowed (needs >= 0)")
         if not self.max_iter >= 1:
             raise ForceQPError(f"max_iter: {self.max_iter} is not allowed (needs >= 1)")
+        if not self.check_termination >= 1:
+            raise ForceQPError(f"check_termination: {self.check_termination} is not allowed (needs >= 1)")
         if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0):
             raise ForceQPError(
                 f"eps_abs, eps_rel: {self.eps_abs}, {self.eps_rel} are not allowed (need > 0, >= 0)"
@@ -104,10 +109,15 @@ def _constraint_matrix(mu: float) -> sp.csc_matrix:
     return A
 
 
+#: Kernel inputs (C order, read-only or not: a plan's support mask is shared read-only between ticks).
+_IN_F1 = types.Array(types.float64, 1, "C", readonly=True)
+_IN_F2 = types.Array(types.float64, 2, "C", readonly=True)
+_IN_B1 = types.Array(types.boolean, 1, "C", readonly=True)
+
+
 @njit(
-    types.void(types.float64[::1], types.float64[::1], types.float64[:, ::1], types.boolean[::1], types.float64,
-               types.float64, types.float64, types.float64, types.float64, types.float64[::1], types.float64[::1],
-               types.float64[::1], types.float64[::1]),
+    types.void(_IN_F1, _IN_F1, _IN_F2, _IN_B1, types.float64, types.float64, types.float64, types.float64,
+               types.float64, types.float64[::1], types.float64[::1], types.float64[::1], types.float64[::1]),
     cache=True, nogil=True,
 )
 def _k_qp_vectors(g, prev, fr, stance, c, two_s, f_min, f_max, inf, q, lo, up, f_ref):  # type: ignore[no-untyped-def]
@@ -138,8 +148,8 @@ def _k_qp_vectors(g, prev, fr, stance, c, two_s, f_min, f_max, inf, q, lo, up, f
 
 
 @njit(
-    types.float64(types.float64[:, ::1], types.float64[:, ::1], types.float64[:, ::1], types.boolean[::1],
-                  types.float64, types.float64, types.float64),
+    types.float64(types.float64[:, ::1], types.float64[:, ::1], _IN_F2, _IN_B1, types.float64, types.float64,
+                  types.float64),
     cache=True, nogil=True,
 )
 def _k_clip(f_world, delta, f_ref, stance, c, f_lo, f_hi):  # type: ignore[no-untyped-def]
@@ -166,6 +176,26 @@ def _k_clip(f_world, delta, f_ref, stance, c, f_lo, f_hi):  # type: ignore[no-un
     return correction
 
 
+@njit(
+    types.Tuple((types.boolean, types.float64))(_IN_F1, _IN_B1, _IN_F2, types.float64, types.float64, types.float64,
+                                                types.float64[:, ::1], types.float64[:, ::1]),
+    cache=True, nogil=True,
+)
+def _k_qp_forces(x, stance, f_ref, c, f_lo, f_hi, delta, f_world):  # type: ignore[no-untyped-def]
+    """OSQP's answer x (12,) as forces: delta (4, 3) = x with the swing rows zero (all zero when
+    x is not finite), f_world = f_ref + delta, then :func:`_k_clip`. (x finite, the largest
+    correction of the clipping [N])."""
+    finite = True
+    for i in range(12):
+        if not math.isfinite(x[i]):
+            finite = False
+    for leg in range(4):
+        for k in range(3):
+            delta[leg, k] = x[3 * leg + k] if (finite and stance[leg]) else 0.0
+            f_world[leg, k] = f_ref[leg, k] + delta[leg, k]
+    return finite, _k_clip(f_world, delta, f_ref, stance, c, f_lo, f_hi)
+
+
 class _TickSolver:
     """The per-tick ``update(q, l, u)`` + ``solve()`` of one OSQP workspace.
 
@@ -189,7 +219,7 @@ class _TickSolver:
         """(x, status text, iterations) of the problem with these q, l, u."""
         if self.direct:
             ext = self._ext
-            ext.update_data_vec(q=q, l=lo, u=up)
+            ext.update_data_vec(q, lo, up)  # positional: pybind11 matches keywords at ~0.7 µs a call
             ext.solve()
             info = ext.info
             return ext.solution.x, str(info.status), int(info.iter)
@@ -215,6 +245,7 @@ class ForceQP:
         self._l = np.zeros(_N_ROWS)
         self._u = np.zeros(_N_ROWS)
         self._f_ref_all = np.zeros((N_LEGS, 3))
+        self._f_ref_flat = self._f_ref_all.reshape(_N_X)  # a view
         self._zero_x = np.zeros(_N_X)
         self._solver = osqp.OSQP()
         self._solver.setup(
@@ -232,6 +263,7 @@ class ForceQP:
             eps_prim_inf=1e-7,
             eps_dual_inf=1e-7,
             adaptive_rho=True,
+            check_termination=cfg.check_termination,
         )
         self._tick_solver = _TickSolver(self._solver)
 
@@ -273,7 +305,7 @@ class ForceQP:
         stance_b = np.asarray(stance, dtype=bool)
         if stance_b.shape != (N_LEGS,):
             raise ForceQPError(f"stance: shape {stance_b.shape} is not allowed (needs ({N_LEGS},) bool)")
-        n = int(stance_b.sum())
+        n = int(np.count_nonzero(stance_b))
         if B_stance.shape != (N_E, 3 * n):
             raise ForceQPError(f"B_stance: shape {B_stance.shape} is not allowed (needs ({N_E}, {3 * n}))")
         if f_ref_stance.shape != (n, 3):
@@ -282,33 +314,38 @@ class ForceQP:
         cfg = self.cfg
         c = self._c
         g = B_stance.T @ (P @ e)  # (3n,)
-        prev = self._zero_x if delta_f_prev is None else np.reshape(delta_f_prev, _N_X)
-        fr = f_ref_stance if f_ref_stance.dtype == np.float64 else np.asarray(f_ref_stance, dtype=float)
-        f_ref = self._f_ref_all
-        _k_qp_vectors(
-            np.ascontiguousarray(g), np.ascontiguousarray(prev, dtype=float), np.ascontiguousarray(fr),
-            np.ascontiguousarray(stance_b),
-            c, 2.0 * cfg.smoothing, cfg.f_min, cfg.f_max, _INF, self._q, self._l, self._u, f_ref.reshape(_N_X),
-        )
-        x, status, iterations = self._tick_solver.update_solve(self._q, self._l, self._u)
-        ok = status == "solved"
-        if x is None or not np.all(np.isfinite(x)):
-            delta = np.zeros((N_LEGS, 3))
-            ok = False
-            self.reset_warm_start()
+        if delta_f_prev is None:
+            prev = self._zero_x
         else:
-            delta = np.array(x, dtype=float).reshape(N_LEGS, 3)
-            delta[~stance_b] = 0.0
-            if not ok:
-                self.reset_warm_start()
+            prev = (delta_f_prev.reshape(_N_X) if isinstance(delta_f_prev, np.ndarray)
+                    else np.reshape(delta_f_prev, _N_X))
+        f_ref = self._f_ref_all
+        try:  # the every-tick case: float64 arrays in C order, as the teacher passes them
+            _k_qp_vectors(g, prev, f_ref_stance, stance_b, c, 2.0 * cfg.smoothing, cfg.f_min, cfg.f_max, _INF,
+                          self._q, self._l, self._u, self._f_ref_flat)
+        except TypeError:
+            fr = f_ref_stance if f_ref_stance.dtype == np.float64 else np.asarray(f_ref_stance, dtype=float)
+            _k_qp_vectors(
+                np.ascontiguousarray(g), np.ascontiguousarray(prev, dtype=float), np.ascontiguousarray(fr),
+                np.ascontiguousarray(stance_b), c, 2.0 * cfg.smoothing, cfg.f_min, cfg.f_max, _INF, self._q,
+                self._l, self._u, self._f_ref_flat,
+            )
+            stance_b = np.ascontiguousarray(stance_b)
+        x, status, iterations = self._tick_solver.update_solve(self._q, self._l, self._u)
+        # δf (swing rows zero; all zero for a non-finite answer), f = f_ref + δf; OSQP meets the
+        # constraints to eps_abs + eps_rel·|f| (≈ 3e-4 N at 300 N): the stance forces are clipped
+        # onto the bounds and the pyramid so the legs never get a force outside them (the
+        # correction is reported).
+        delta, f_world = np.empty((N_LEGS, 3)), np.empty((N_LEGS, 3))
+        finite, correction = _k_qp_forces(self._zero_x if x is None else x, stance_b, f_ref, c, cfg.f_min,
+                                          cfg.f_max, delta, f_world)
+        ok = status == "solved" and x is not None and finite
+        if not ok:
+            self.reset_warm_start()
         if status == "maximum iterations reached":
             status = f"{status} ({cfg.max_iter})"
-        f_world = f_ref + delta
-        # OSQP meets the constraints to eps_abs + eps_rel·|f| (≈ 3e-4 N at 300 N): clip the
-        # stance forces onto the bounds and the pyramid so the legs never get a force outside
-        # them; the correction is reported.
-        correction = _k_clip(f_world, delta, f_ref, np.ascontiguousarray(stance_b), c, cfg.f_min, cfg.f_max)
-        return QPResult(
+        return new_frozen(
+            QPResult,
             delta_f=delta,
             f_world=f_world,
             status=status,
