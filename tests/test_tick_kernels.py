@@ -350,10 +350,11 @@ def test_tick_with_inputs_the_kernels_do_not_take(rm: RobotModel) -> None:
 
 
 def _dispatchers() -> dict[str, object]:
+    from numba.core.registry import CPUDispatcher
+
     import controller.force_qp
     import controller.selector
     import go2.kinematics
-    from numba.core.registry import CPUDispatcher
 
     out = {}
     for mod in (tk, controller.force_qp, controller.selector, go2.kinematics):
@@ -372,7 +373,7 @@ def test_kernels_compile_at_import_never_in_a_tick(rm: RobotModel) -> None:
     before = {name: len(d.signatures) for name, d in ds.items()}
     rng = np.random.default_rng(13)
     teacher = BalanceController(BalanceConfig(), rm)
-    for k in range(40):
+    for _k in range(40):
         ms, body, q, dq = _random_model(rm, rng)
         teacher.tick(_random_plan(rng, ms), ms, body, q, dq)
         teacher.after_command()
