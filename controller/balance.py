@@ -63,7 +63,7 @@ from controller import tick_kernels as tk
 from controller.force_qp import ForceQP, ForceQPConfig, QPResult
 from controller.frozen import new_frozen
 from controller.robot_model import ModelState, RobotModel, stance_torques
-from controller.schedule import PhasePlan
+from controller.schedule import PhasePlan, support_mask
 from controller.selector import (
     CertifiedFamily,
     CertifiedRegion,
@@ -129,6 +129,8 @@ class BalanceConfig:
     f_min: float = F_MIN
     f_max: float = F_MAX
     riccati_every: int = 25
+    #: ticks between solves ahead of a support change (the model of the next support moves slowly)
+    ahead_every: int = 100
     stance_kd: float = 0.5
     swing_kp: float = 60.0
     swing_kd: float = 2.0
@@ -205,6 +207,16 @@ class BalanceMemory:
     riccati_job_JiRt: np.ndarray = field(default_factory=lambda: np.eye(3))  # J⁻¹R_dᵀ at its start
     # The teacher tick's model for the periodic re-solve, taken by ``after_command`` (None: none asked).
     refresh_model: tuple | None = None
+    # The solve ahead: P for the support set the plan goes to next, solved off the command's path
+    # while the current phase runs, so that the tick of the support change needs no whole solve.
+    ahead_model: tuple | None = None  # this tick's model for it, taken by ``after_command``
+    ahead_job: SignRiccati | None = None  # in progress
+    ahead_key: tuple[bool, ...] | None = None  # the support set of ahead_job / ahead_P
+    ahead_P: np.ndarray | None = None  # ready, for ahead_key
+    ahead_JiRt: np.ndarray = field(default_factory=lambda: np.eye(3))  # J⁻¹R_dᵀ of its model
+    ticks_since_ahead: int = 0
+    whole_solves: int = 0  # support changes (and the first tick, hand-overs) solved whole in the tick
+    ahead_used: int = 0  # support changes that took the P solved ahead
     selector_pair: str | None = None  # the two-leg phase the selector's latch belongs to
     selector_why: str = ""  # why the teacher took over from the network in it ("" : it did not)
     selector_left: bool = False  # the error left the box under the teacher in it (four legs asked)
@@ -452,10 +464,56 @@ class BalanceController:
         work, off the command's path, seldom still runs when the next state comes. A failed
         re-solve keeps the previous P. Returns whether P was replaced. A tick without a call leaves its model noted
         until the next tick replaces it (nothing else waits for it)."""
+        ahead, self.mem.ahead_model = self.mem.ahead_model, None
+        if ahead is not None:
+            self._step_ahead(*ahead)
         model, self.mem.refresh_model = self.mem.refresh_model, None
         if model is None:
             return False
         return self._refresh_riccati(*model)
+
+    def _step_ahead(self, mass_kg: float, I_com_world: np.ndarray, R_d: np.ndarray, p_contact: np.ndarray,
+                    p_com: np.ndarray, f_ref4: np.ndarray, loaded: np.ndarray, nxt: np.ndarray) -> None:
+        """One piece of the solve ahead (:class:`SignRiccati`, as the periodic re-solve): P for the
+        support set ``nxt`` on this tick's model, A from the feet loaded now (those of the support
+        change's tick: the next support and the feet ramping), B from ``nxt``'s feet. Started
+        again every ``ahead_every`` ticks while the phase lasts, so P is at most that old."""
+        mem = self.mem
+        key = tuple(bool(x) for x in nxt)
+        job = mem.ahead_job
+        if job is not None and mem.ahead_key != key:
+            job = mem.ahead_job = None  # the plan now goes elsewhere
+        if job is None:
+            fresh = mem.ahead_P is not None and mem.ahead_key == key and mem.ticks_since_ahead < self.cfg.ahead_every
+            if fresh or not np.all(loaded[nxt]):
+                return  # a next support foot not loaded yet (not on the ground): wait for it
+            A, B_all = vbl_matrices(mass_kg, I_com_world, R_d, p_contact[loaded] - p_com, f_ref4[loaded])
+            Q, R = self._Q_R[int(nxt.sum())]
+            mem.ahead_job = SignRiccati(A, B_all[:, np.repeat(nxt[loaded], 3)], Q, R)
+            mem.ahead_key = key
+            mem.ahead_JiRt = inertia_map(I_com_world, R_d)
+            mem.ticks_since_ahead = 0
+            if mem.ahead_P is not None and mem.ahead_key != key:
+                mem.ahead_P = None
+            return
+        try:
+            if not job.step():
+                return
+        except VblError:
+            mem.ahead_job = None  # the support change solves whole, as without it
+            return
+        mem.ahead_job = None
+        mem.ahead_P = job.P
+
+    @staticmethod
+    def _next_support(plan: PhasePlan, support: np.ndarray, n_support: int, any_ramp: bool) -> np.ndarray | None:
+        """The support set the plan goes to next, where it is known: the shift's pair from four
+        feet, four feet again once the landed foot is loaded back (a ramp on two-foot support)."""
+        if n_support == N_LEGS and plan.pair is not None:
+            return support_mask(plan.pair)
+        if n_support == 2 and any_ramp and plan.pair is None:
+            return np.ones(N_LEGS, dtype=bool)
+        return None
 
     def _refresh_riccati(self, mass_kg: float, I_com_world: np.ndarray, R_d: np.ndarray, p_contact: np.ndarray,
                          p_com: np.ndarray, f_ref4: np.ndarray, support: np.ndarray, ramp: np.ndarray) -> bool:
@@ -535,7 +593,25 @@ class BalanceController:
                 # B is built below if the QP runs (a network's tick does not need it), with the
                 # J⁻¹R_dᵀ held before this tick's refresh.
                 B, JiRt = None, self._JiRt
-                if mem.P is None or key != mem.P_support or (net is None and mem.P_behind):
+                nxt = self._next_support(plan, support, n_support, any_ramp)
+                if nxt is not None:
+                    mem.ticks_since_ahead += 1
+                    mem.ahead_model = (body.mass_kg, body.I_com_world, ref.R_world_base, p_contact,
+                                       body.p_com_world, f_ref4, support | ramp, nxt)
+                ahead = (mem.P is not None and key != mem.P_support and mem.ahead_P is not None
+                         and mem.ahead_key == key and net is None)
+                if ahead:
+                    # The support changed as planned: take the P solved ahead for it and re-solve
+                    # on this tick's model at once (after the command, piece by piece).
+                    mem.P, mem.P_support, mem.P_behind = mem.ahead_P, key, False
+                    self._JiRt = JiRt = mem.ahead_JiRt
+                    mem.ahead_P = mem.ahead_job = mem.ahead_key = None
+                    mem.riccati_job = None  # a re-solve of the former support
+                    mem.ticks_since_riccati = cfg.riccati_every
+                    mem.ahead_used += 1
+                    mem.refresh_model = (body.mass_kg, body.I_com_world, ref.R_world_base, p_contact,
+                                         body.p_com_world, f_ref4, support, ramp)
+                elif mem.P is None or key != mem.P_support or (net is None and mem.P_behind):
                     # A whole solve now: the first tick, a support change, or the teacher taking
                     # over from a network (P was not refreshed while the network acted).
                     # A from every loaded foot's force (the imposed ramp forces move with the CoM
@@ -545,6 +621,7 @@ class BalanceController:
                     A, B_all = vbl_matrices(body.mass_kg, body.I_com_world, ref.R_world_base, r, f_ref4[loaded])
                     B = B_all[:, np.repeat(support[loaded], 3)]
                     ric_fail = self._solve_riccati(A, B, support)
+                    mem.whole_solves += 1
                     riccati_solved = not ric_fail
                     if ric_fail and mem.P is None:
                         failure = ric_fail

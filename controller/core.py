@@ -340,6 +340,14 @@ class Controller:
             mem.phase_log.append((t, new.phase.value, new.why))
         return new
 
+    def riccati_stats(self) -> dict[str, int] | None:
+        """How the teacher's support changes got their P: ``whole_solves`` in the tick (the first
+        tick, hand-overs, an unplanned change) and ``ahead_used`` (solved ahead, off the path)."""
+        if self.teacher is None:
+            return None
+        m = self.teacher.mem
+        return {"whole_solves": m.whole_solves, "ahead_used": m.ahead_used}
+
     def mode_history(self) -> list[dict]:
         return [{"t": t, "mode": m, "why": w} for t, m, w in self.mem.mode_log]
 

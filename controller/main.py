@@ -271,6 +271,7 @@ def run_controller(opts: ControllerOptions) -> dict:
         "fault_rules": rules.summary(),
         "fault_log": fault_log,
         "selector": list(ctrl.selector_log),
+        "riccati": ctrl.riccati_stats(),
         "peak_rss_mb": peak_rss_mb(),
         # CPU time of the whole process (control, log, Zenoh's threads) from the first state to the
         # last command, and per tick; the log writer's own process is not in it (log_writer.cpu_s).

@@ -594,3 +594,55 @@ def test_closed_loop_full_balance_with_unknown_payload() -> None:
     _check_holds(res, ("rflh", "lfrh"), sc.gait.hold_s, com_err_max_m=0.05)
     est = ctrl.payload_history()[0]
     assert est["ok"] and est["mass_kg"] == pytest.approx(16.2, abs=0.1)
+
+
+def test_support_changes_take_the_riccati_solved_ahead() -> None:
+    """Issue 19 item 3: P for the next support set is solved while the current phase runs, so the
+    ticks of the planned support changes (four feet -> the pair at unload, the pair -> four feet
+    after the landed foot is loaded back) do no whole Riccati solve; only the first force tick does.
+    The P they take is the solve ahead's, replaced by a re-solve on the tick's own model within a
+    few ticks; the robot goes through both changes standing."""
+    from controller.vbl import SignRiccati
+
+    sc = load_scenario("balance", ["gait.settle_s=0.6", "gait.hold_s=0.2", "gait.pairs=[lfrh]", "pushes=[]"])
+    sim = Go2Sim(sc)
+    ctrl = Controller(ControllerConfig.for_scenario(sc, "vbl"))
+    teacher = None
+    supports: list[tuple[bool, ...]] = []
+    replaced_after: list[int] = []
+    since_change: int | None = None
+    done_at: int | None = None
+    for k in range(6000):
+        if done_at is not None and k > done_at + 100:
+            break
+        st = wire.decode_state(wire.encode_state(sim.state()))
+        jc = ctrl.step_command(st)
+        teacher = ctrl.teacher
+        assert teacher is not None
+        mem = teacher.mem
+        if mem.P_support is not None and (not supports or supports[-1] != mem.P_support):
+            supports.append(mem.P_support)
+            if len(supports) == 3:
+                done_at = k
+            since_change = 0
+            P_taken = mem.P
+        elif since_change is not None:
+            since_change += 1
+            if mem.P is not P_taken:  # the re-solve on the tick's own model replaced it
+                replaced_after.append(since_change)
+                since_change = None
+        ctrl.after_command()
+        ctrl.take_log()
+        cmd = wire.Command(seq=0, ack=st.seq, p_des=jc.p_des, v_des=jc.v_des, kp=jc.kp, kd=jc.kd, t_ff=jc.t_ff)
+        sim.apply_command(wire.decode_command(wire.encode_command(cmd)))
+        sim.step_tick(answered_seq=st.seq)
+        sim.next_state_seq()
+    assert teacher is not None
+    lfrh = tuple(leg in PAIRS["lfrh"] for leg in LEGS)
+    assert supports[:3] == [(True,) * 4, lfrh, (True,) * 4], supports
+    assert teacher.mem.whole_solves == 1 and teacher.mem.ahead_used == 2
+    # each change's P was replaced by the re-solve on its own model soon after (~11 sign-iteration pieces)
+    assert len(replaced_after) >= 3 and all(n <= 30 for n in replaced_after[1:3]), replaced_after
+    tr = sim.truth()
+    assert not tr.get("nonfoot_contact") and ctrl.mem.mode != Mode.DAMP
+    assert isinstance(teacher.mem.ahead_job, SignRiccati | None)
