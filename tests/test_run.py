@@ -130,8 +130,12 @@ def test_ctrl_c_stops_both_processes_and_keeps_logs(tmp_path: Path) -> None:
         text=True,
         start_new_session=True,
     )
+    # The log file is opened before the link is up: wait until ticks are being written to it
+    # (a slow start-up on a loaded host took more than 1.5 s from there to the first tick).
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (out / "run.mcap").exists():
+    while time.monotonic() < deadline and not (
+        (out / "run.mcap").exists() and (out / "run.mcap").stat().st_size > 64_000
+    ):
         time.sleep(0.1)
     time.sleep(2.0)
     os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
