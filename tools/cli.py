@@ -1075,6 +1075,7 @@ AddressOpt = Annotated[
     typer.Option("--address", help="Ray cluster to use with --engine ray (host:port of its head, or 'auto'); "
                  "default: start a local cluster on 127.0.0.1 and stop it at the end."),
 ]
+JobsOpt = Annotated[int, typer.Option("--jobs", help="Runs at a time (local pool threads or local Ray workers).")]
 RetriesOpt = Annotated[
     int, typer.Option("--retries", help="Times a run is started again when its worker is killed (SIGKILL, a lost "
                       "Ray worker or node); a run that fails otherwise is recorded as failed, not retried.")
@@ -1390,7 +1391,7 @@ def sweep_map(
     ] = None,
     engine: EngineOpt = "local",
     address: AddressOpt = None,
-    jobs: Annotated[int, typer.Option("--jobs", help="Runs at a time (local pool threads or local Ray workers).")] = 1,
+    jobs: JobsOpt = 1,
     retries: RetriesOpt = 2,
     json_: JsonOpt = False,
 ) -> None:
@@ -1483,7 +1484,7 @@ def collect_many(
     ] = None,
     engine: EngineOpt = "local",
     address: AddressOpt = None,
-    jobs: Annotated[int, typer.Option("--jobs", help="Runs at a time (local pool threads or local Ray workers).")] = 1,
+    jobs: JobsOpt = 1,
     retries: RetriesOpt = 2,
     json_: JsonOpt = False,
 ) -> None:
