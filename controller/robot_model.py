@@ -130,7 +130,6 @@ class RobotModel:
             raise RobotModelError(f"q, dq: shapes {q.shape}, {dq.shape} are not allowed (need ({N_MOTORS},))")
         if self._body_range is None:
             return self._update_numpy(p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
-        m, d = self.model, self.data
         try:
             done = tk.k_model_state_in(self._qpos, self._qvel, self._qa, self._va, self._qpos_adr_k,
                                        self._dof_adr_k, p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
@@ -138,11 +137,7 @@ class RobotModel:
             done = False
         if not done:
             return self._update_numpy(p_base_world, quat_wxyz, v_base_world, w_base, q, dq)
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        mujoco.mj_comVel(m, d)
-        mujoco.mj_rne(m, d, 0, self._bias)
-        mujoco.mj_subtreeVel(m, d)
+        self._passes()
         p_feet_base, J_feet_base = feet_kinematics_base(q)
         I_com, R = np.empty((3, 3)), np.empty((3, 3))
         p_base, p_com, v_com = np.empty(3), np.empty(3), np.empty(3)
@@ -168,6 +163,16 @@ class RobotModel:
             tau_bias=tau_bias,
         )
 
+    def _passes(self) -> None:
+        """MuJoCo's passes over the configuration just written: kinematics, CoM positions and
+        velocities, the bias torques (RNE without acceleration) into ``_bias``, subtree velocities."""
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, self._bias)
+        mujoco.mj_subtreeVel(m, d)
+
     def _update_numpy(
         self,
         p_base_world: np.ndarray,
@@ -178,18 +183,13 @@ class RobotModel:
         dq: np.ndarray,
     ) -> ModelState:
         """:meth:`update` in numpy (the compiled path's reference; q, dq checked (12,) floats)."""
-        m, d = self.model, self.data
         self._qpos_base_pos[:] = p_base_world
         self._qpos_base_quat[:] = quat_wxyz
         self._qpos[self._qpos_adr] = q
         self._qvel_base_lin[:] = v_base_world
         self._qvel_base_ang[:] = w_base
         self._qvel[self._dof_adr] = dq
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        mujoco.mj_comVel(m, d)
-        mujoco.mj_rne(m, d, 0, self._bias)
-        mujoco.mj_subtreeVel(m, d)
+        self._passes()
         ci = np.add.reduce(self._cinert[self._robot_rows], axis=0)
         R = self._xmat_base.reshape(3, 3).copy()
         p_base = self._xpos_base.copy()
