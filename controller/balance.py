@@ -213,7 +213,8 @@ class BalanceMemory:
     ahead_job: SignRiccati | None = None  # in progress
     ahead_key: tuple[bool, ...] | None = None  # the support set of ahead_job / ahead_P
     ahead_P: np.ndarray | None = None  # ready, for ahead_key
-    ahead_JiRt: np.ndarray = field(default_factory=lambda: np.eye(3))  # J⁻¹R_dᵀ of its model
+    ahead_job_JiRt: np.ndarray = field(default_factory=lambda: np.eye(3))  # J⁻¹R_dᵀ of ahead_job's model
+    ahead_JiRt: np.ndarray = field(default_factory=lambda: np.eye(3))  # J⁻¹R_dᵀ of ahead_P's model
     ticks_since_ahead: int = 0
     whole_solves: int = 0  # support changes (and the first tick, hand-overs) solved whole in the tick
     ahead_used: int = 0  # support changes that took the P solved ahead
@@ -489,12 +490,12 @@ class BalanceController:
                 return  # a next support foot not loaded yet (not on the ground): wait for it
             A, B_all = vbl_matrices(mass_kg, I_com_world, R_d, p_contact[loaded] - p_com, f_ref4[loaded])
             Q, R = self._Q_R[int(nxt.sum())]
+            if mem.ahead_key != key:
+                mem.ahead_P = None  # solved for another support set: never taken for this one
             mem.ahead_job = SignRiccati(A, B_all[:, np.repeat(nxt[loaded], 3)], Q, R)
             mem.ahead_key = key
-            mem.ahead_JiRt = inertia_map(I_com_world, R_d)
+            mem.ahead_job_JiRt = inertia_map(I_com_world, R_d)
             mem.ticks_since_ahead = 0
-            if mem.ahead_P is not None and mem.ahead_key != key:
-                mem.ahead_P = None
             return
         try:
             if not job.step():
@@ -503,7 +504,7 @@ class BalanceController:
             mem.ahead_job = None  # the support change solves whole, as without it
             return
         mem.ahead_job = None
-        mem.ahead_P = job.P
+        mem.ahead_P, mem.ahead_JiRt = job.P, mem.ahead_job_JiRt
 
     @staticmethod
     def _next_support(plan: PhasePlan, support: np.ndarray, n_support: int, any_ramp: bool) -> np.ndarray | None:

@@ -646,3 +646,22 @@ def test_support_changes_take_the_riccati_solved_ahead() -> None:
     tr = sim.truth()
     assert not tr.get("nonfoot_contact") and ctrl.mem.mode != Mode.DAMP
     assert isinstance(teacher.mem.ahead_job, SignRiccati | None)
+
+
+def test_a_solve_ahead_for_another_support_set_is_never_taken() -> None:
+    """When the plan's next support set changes, the P solved ahead for the former one is dropped
+    before the new solve starts, so a support change during that solve solves whole instead."""
+    teacher = BalanceController(BalanceConfig(), RobotModel())
+    mem = teacher.mem
+    four = np.ones(4, dtype=bool)
+    lfrh = np.array([leg in PAIRS["lfrh"] for leg in LEGS])
+    mem.ahead_P, mem.ahead_key = np.eye(12), tuple(bool(x) for x in four)
+    p_contact = np.array([[0.19, -0.12, 0.0], [0.19, 0.12, 0.0], [-0.19, -0.12, 0.0], [-0.19, 0.12, 0.0]])
+    f_ref4 = np.tile([0.0, 0.0, 15.0 * GRAVITY / 4], (4, 1))
+    args = (15.0, np.diag([0.1, 0.25, 0.3]), np.eye(3), p_contact, np.array([0.0, 0.0, 0.3]), f_ref4, four)
+    teacher._step_ahead(*args, lfrh)
+    assert mem.ahead_P is None and mem.ahead_key == tuple(bool(x) for x in lfrh) and mem.ahead_job is not None
+    while mem.ahead_job is not None:
+        teacher._step_ahead(*args, lfrh)
+    assert mem.ahead_P is not None and mem.ahead_P.shape == (12, 12)
+    np.testing.assert_array_equal(mem.ahead_JiRt, inertia_map(np.diag([0.1, 0.25, 0.3]), np.eye(3)))
