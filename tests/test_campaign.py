@@ -212,11 +212,15 @@ def test_ctrl_c_stops_the_pool_and_keeps_only_finished_runs(tmp_path: Path, monk
     monkeypatch.setattr(C, "execute", fake_execute)
     specs = [_spec(f"s{i}", (f"seed={i}",)) for i in range(4)]
     eng = LocalEngine(jobs=1)
+    # Ctrl-C as a command-line process gets it: Python's own SIGINT handler, whatever an earlier
+    # test of this session left installed.
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         c = Campaign(tmp_path, eng)
         with pytest.raises(C.CampaignInterrupted) as e:
             c.run_all(specs)
     finally:
+        signal.signal(signal.SIGINT, old_int)
         eng.close()
     assert started == ["s0", "s1", "s2"]
     assert (e.value.summary["runs"], e.value.summary["interrupted"]) == (2, 2)
